@@ -1,0 +1,47 @@
+# LLGD's one entry point. The project's virtual environment lives in .venv in the checkout.
+# Run `make help` for the targets.
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+# torch is pinned to the CPU wheel on this machine's disk and installed first, so that the
+# range in pyproject.toml is already satisfied and no CUDA build is pulled in.
+TORCH_PIN ?= torch==2.13.0
+PYTEST_ARGS ?=
+SHEET ?= docs/contact_sheet.png
+
+.PHONY: help install test sheet bench-data lock clean
+
+help:
+	@echo "make install     create $(VENV) with torch (CPU) and the train and dev extras"
+	@echo "make test        install, then run the whole test suite (what CI runs)"
+	@echo "make sheet       install, then render a contact sheet of the synthetic test set to $(SHEET)"
+	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
+	@echo "make lock        re-lock the runtime (serve) dependencies into requirements/serve.lock"
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q $(TORCH_PIN)
+	$(PIP) install -q -e '.[train,dev]'
+	touch $@
+
+install: $(VENV)/.installed
+
+test: install
+	$(PY) -m pytest -n 2 $(PYTEST_ARGS)
+
+sheet: install
+	$(PY) -m model.data.contact_sheet --split test_unseen --count 24 --out $(SHEET)
+
+bench-data: install
+	$(PY) bench/synthetic_speed.py --count 10000 --image-size 224 --workers 2
+
+lock: install
+	$(PIP) install -q pip-tools
+	$(VENV)/bin/pip-compile --quiet --extra serve --strip-extras --no-emit-index-url --no-emit-find-links \
+		--annotation-style line -o requirements/serve.lock pyproject.toml
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

@@ -1,0 +1,1 @@
+"""LLGD's training side: data, networks, losses, the trainer and evaluation (torch)."""

@@ -1,0 +1,492 @@
+"""Reader for the Grasp-Anything (v1) and Grasp-Anything++ datasets, yielding ``Sample``.
+
+Layouts (see ``model/data/splits/README.md`` and ``docs/grasp-anything.md``):
+
+- ``grasp-anything``: ``image/<hash>.jpg``, ``grasp_label_positive/<hash>_<obj>.pt``,
+  ``prompt/<hash>.pkl`` or ``scene_description/<hash>.pkl`` = ``(scene prompt, queries)``,
+  optional ``mask/<hash>_<obj>.npy``. Split key = label stem ``<hash>_<obj>``. The prompt of
+  a sample is ``"grasp the " + queries[obj]``.
+- ``grasp-anything++``: ``image/<hash>.jpg``, ``positive_grasp/`` or ``grasp_label/``
+  holding ``<hash>_<obj>_<part>.pt``, ``grasp_instructions/<hash>_<obj>_<part>.pkl`` (the
+  instruction sentence, which is the prompt), optional ``prompt/<hash>.pkl`` and masks in
+  ``mask/`` or ``part_mask/`` (``<label stem>.npy``, else ``<hash>_<obj>.npy``). Split key =
+  ``<hash>_<obj>``.
+
+Splits: Grasp-Anything++ publishes ``train`` (train_seen.txt), ``test_seen`` and
+``test_unseen``. Grasp-Anything publishes only ``seen`` and ``unseen``; we also offer
+``train`` / ``test_seen``, a fixed division of ``seen`` by key hash (:func:`v1_is_test_key`:
+a key is a test key when ``int(sha256(key).hexdigest()[:8], 16) % 10 == 0``, so about
+``TEST_FRACTION`` = 10% of seen keys), and ``test_unseen`` = ``unseen``.
+
+Label rows are ``[quality, x, y, w, h, theta]`` with theta in degrees clockwise on screen;
+:func:`label_rows_to_grasps` turns them into ``Grasp(x, y, w, h, angle=-theta)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from core.grasp import Grasp
+from model.data.safe_pickle import load_pickle
+from model.data.sample import Sample
+
+V1 = "grasp-anything"
+V2 = "grasp-anything++"
+VERSIONS = (V1, V2)
+
+SPLITS_DIR = Path(__file__).parent / "splits"
+
+# v1 "seen" is divided into train / test_seen by key hash: bucket 0 of TEST_MODULUS is test.
+TEST_MODULUS = 10
+TEST_FRACTION = 1.0 / TEST_MODULUS
+
+# Split name -> (list file, keep v1 test keys?) where None means "keep every key".
+_SPLITS: dict[str, dict[str, tuple[str, bool | None]]] = {
+    V1: {
+        "seen": ("seen.txt", None),
+        "unseen": ("unseen.txt", None),
+        "train": ("seen.txt", False),
+        "test_seen": ("seen.txt", True),
+        "test_unseen": ("unseen.txt", None),
+    },
+    V2: {
+        "train": ("train_seen.txt", None),
+        "test_seen": ("test_seen.txt", None),
+        "test_unseen": ("test_unseen.txt", None),
+    },
+}
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+_MAX_LISTED = 10  # entries / examples shown in error messages
+
+
+class DatasetLayoutError(Exception):
+    """The folder is not a Grasp-Anything dataset, or the split finds no usable sample."""
+
+
+# --------------------------------------------------------------------------- splits
+
+
+def v1_is_test_key(key: str) -> bool:
+    """Whether a Grasp-Anything v1 ``seen`` key belongs to ``test_seen`` (else ``train``).
+
+    ``int(sha256(key.encode()).hexdigest()[:8], 16) % TEST_MODULUS == 0``: deterministic,
+    independent of the order of files or of Python's hash seed, about TEST_FRACTION of keys.
+    """
+    return int(hashlib.sha256(key.encode()).hexdigest()[:8], 16) % TEST_MODULUS == 0
+
+
+def split_names(version: str) -> tuple[str, ...]:
+    """The split names offered for ``version``."""
+    return tuple(_SPLITS[_check_version(version)])
+
+
+@functools.lru_cache(maxsize=None)
+def load_split_keys(version: str, split: str) -> frozenset[str]:
+    """The keys (``<hash>_<obj>``) of one split, read from the shipped lists."""
+    names = _SPLITS[_check_version(version)]
+    if split not in names:
+        raise ValueError(
+            f"unknown split {split!r} for {version}; valid splits: {', '.join(names)}"
+        )
+    filename, want_test = names[split]
+    text = (SPLITS_DIR / version / filename).read_text()
+    keys = (line.strip() for line in text.splitlines())
+    return frozenset(
+        k for k in keys if k and (want_test is None or v1_is_test_key(k) == want_test)
+    )
+
+
+def _check_version(version: str) -> str:
+    if version not in VERSIONS:
+        raise ValueError(f"unknown version {version!r}; expected one of {', '.join(VERSIONS)}")
+    return version
+
+
+# --------------------------------------------------------------------------- labels
+
+
+def label_rows_to_grasps(rows: Any) -> list[Grasp]:
+    """Grasp-Anything label rows ``[quality, x, y, w, h, theta_deg]`` -> our ``Grasp``s.
+
+    The stored theta is clockwise on screen: the reference loader builds GR-ConvNet's
+    ``Grasp(center=[y, x], angle=-theta/180*pi, length=w, width=h)``, whose corners are
+    exactly those of ``Grasp(x, y, width=w, height=h, angle=-theta)`` in our convention
+    (angles counter-clockwise on screen). Accepts a tensor, array or nested list, (N, 6)
+    or a single (6,) row. Rows with non-finite values or non-positive w/h are dropped.
+    """
+    if hasattr(rows, "detach"):  # a torch tensor, without importing torch here
+        rows = rows.detach().cpu().numpy()
+    arr = np.asarray(rows, dtype=np.float64)
+    if arr.ndim == 1 and arr.size == 6:
+        arr = arr.reshape(1, 6)
+    if arr.size == 0:
+        return []
+    if arr.ndim != 2 or arr.shape[1] != 6:
+        raise ValueError(f"label rows must be (N, 6) [quality, x, y, w, h, theta], got {arr.shape}")
+    keep = np.isfinite(arr).all(axis=1) & (arr[:, 3] > 0) & (arr[:, 4] > 0)
+    return [Grasp(x=x, y=y, width=w, height=h, angle=-t) for _, x, y, w, h, t in arr[keep]]
+
+
+def load_label_file(path: str | os.PathLike[str]) -> list[Grasp]:
+    """The valid grasps of a ``.pt`` label file; an error naming the file if it has none."""
+    try:
+        import torch  # lazy: only label reading needs torch, ``import model.data`` does not
+    except ImportError as exc:
+        raise ImportError(
+            f"reading Grasp-Anything label files ({path}) needs PyTorch; install torch"
+        ) from exc
+    try:
+        rows = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{path}: could not read label tensor: {exc}") from exc
+    try:
+        grasps = label_rows_to_grasps(rows)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+    if not grasps:
+        raise ValueError(f"{path}: no valid grasp row (finite, w > 0, h > 0)")
+    return grasps
+
+
+# --------------------------------------------------------------------------- layouts
+
+
+@dataclass(frozen=True)
+class _Layout:
+    version: str
+    labels: tuple[str, ...]  # alternative names of the label folder; the first present wins
+    text: tuple[str, ...]  # prompt (v1) or instruction (v2) folder
+    masks: tuple[str, ...]  # optional
+
+    def describe(self) -> str:
+        labels, text = _alternatives(self.labels), _alternatives(self.text)
+        return (f"{self.version}: needs image/ (under root), {labels}, {text}; "
+                f"optional {_alternatives(self.masks)}")
+
+
+def _alternatives(names: Sequence[str]) -> str:
+    text = " or ".join(f"{n}/" for n in names)
+    return f"({text})" if len(names) > 1 else text
+
+
+_LAYOUTS = {
+    V1: _Layout(V1, ("grasp_label_positive",), ("prompt", "scene_description"), ("mask",)),
+    V2: _Layout(V2, ("positive_grasp", "grasp_label"), ("grasp_instructions",), ("mask", "part_mask")),
+}
+
+
+def _listdir(folder: Path) -> list[str]:
+    """Entry names of ``folder`` (one scandir), [] when it does not exist."""
+    try:
+        with os.scandir(folder) as it:
+            return [e.name for e in it]
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+
+
+def _subdirs(folder: Path) -> set[str]:
+    try:
+        with os.scandir(folder) as it:
+            return {e.name for e in it if e.is_dir()}
+    except (FileNotFoundError, NotADirectoryError):
+        return set()
+
+
+def _first(names: Sequence[str], present: set[str]) -> str | None:
+    return next((n for n in names if n in present), None)
+
+
+def _found(folder: Path) -> str:
+    """What ``folder`` holds (first entries, folders marked with /), for error messages."""
+    try:
+        with os.scandir(folder) as it:
+            names = sorted(e.name + ("/" if e.is_dir() else "") for e in it)
+    except OSError:
+        return f"{folder} does not exist or is not a folder"
+    if not names:
+        return f"{folder} is empty"
+    shown = ", ".join(names[:_MAX_LISTED]) + (", ..." if len(names) > _MAX_LISTED else "")
+    return f"found in {folder} ({len(names)} entries): {shown}"
+
+
+@dataclass(frozen=True)
+class _Item:
+    key: str
+    image_id: str
+    object_id: int
+    part: str | None
+    label: str
+    image: str
+    text: str  # v1: scene prompt pickle; v2: instruction pickle
+    mask: str | None
+
+
+# --------------------------------------------------------------------------- dataset
+
+
+class GraspAnythingDataset:
+    """Grasp-Anything / Grasp-Anything++ samples of one split, as ``Sample`` objects.
+
+    ``root`` holds ``image/`` (and the annotation folders unless ``annotations_root`` is
+    given). ``version`` is None (detect from the folders), ``"grasp-anything"`` or
+    ``"grasp-anything++"``. ``split``: v2 ``train`` / ``test_seen`` / ``test_unseen``;
+    v1 ``seen`` / ``unseen`` / ``train`` / ``test_seen`` / ``test_unseen`` (train and
+    test_seen divide seen by :func:`v1_is_test_key`). ``on_missing="skip"`` skips, with one
+    warning, label files whose image or prompt/instruction file is missing; ``"error"``
+    raises :class:`DatasetLayoutError`.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        split: str = "test_seen",
+        *,
+        annotations_root: str | os.PathLike[str] | None = None,
+        version: str | None = None,
+        on_missing: str = "error",
+    ) -> None:
+        if on_missing not in ("error", "skip"):
+            raise ValueError(f"on_missing must be 'error' or 'skip', got {on_missing!r}")
+        self.root = Path(root)
+        self.annotations_root = Path(annotations_root) if annotations_root is not None else self.root
+        layout, folders = self._detect(version)
+        self.version = layout.version
+        self.split = split
+        split_keys = load_split_keys(self.version, split)  # ValueError listing valid splits
+        self._items = self._index(layout, folders, split_keys, on_missing)
+
+    # -- construction
+
+    def _detect(self, version: str | None) -> tuple[_Layout, dict[str, str | None]]:
+        """The layout present (and its chosen folder names), or an error naming all tried."""
+        candidates = [_LAYOUTS[_check_version(version)]] if version else list(_LAYOUTS.values())
+        ann_dirs = _subdirs(self.annotations_root)
+        root_dirs = _subdirs(self.root) if self.annotations_root != self.root else ann_dirs
+        matches, tried = [], []
+        for lay in candidates:
+            folders = {
+                "labels": _first(lay.labels, ann_dirs),
+                "text": _first(lay.text, ann_dirs),
+                "masks": _first(lay.masks, ann_dirs),
+            }
+            lacking = [] if "image" in root_dirs else ["image/"]
+            lacking += [_alternatives(n) for n in (lay.labels, lay.text) if _first(n, ann_dirs) is None]
+            if lacking:
+                tried.append(f"  - {lay.describe()}; missing {', '.join(lacking)}\n")
+            else:
+                matches.append((lay, folders))
+        if len(matches) > 1:
+            raise DatasetLayoutError(
+                f"{self.annotations_root} matches several layouts "
+                f"({', '.join(m[0].version for m in matches)}); pass version=..."
+            )
+        if matches:
+            return matches[0]
+        where = str(self.root)
+        found = [_found(self.root)]
+        if self.annotations_root != self.root:
+            where += f" (annotations in {self.annotations_root})"
+            found.append(_found(self.annotations_root))
+        raise DatasetLayoutError(
+            f"no Grasp-Anything layout found at {where}. Layouts tried:\n"
+            + "".join(tried)
+            + "\n".join(found)
+        )
+
+    def _index(
+        self, layout: _Layout, folders: dict[str, str | None], split_keys: frozenset[str], on_missing: str
+    ) -> list[_Item]:
+        ann = self.annotations_root
+        label_dir, text_dir = ann / folders["labels"], ann / folders["text"]
+        mask_dir = ann / folders["masks"] if folders["masks"] else None
+        # One listing per folder; membership tests on sets replace per-file stat calls.
+        label_names = sorted(n for n in _listdir(label_dir) if n.endswith(".pt"))
+        images = set(_listdir(self.root / "image"))
+        texts = set(_listdir(text_dir))
+        masks = set(_listdir(mask_dir)) if mask_dir else set()
+
+        items: list[_Item] = []
+        text_kind = "prompt" if layout.version == V1 else "instruction"
+        missing: dict[str, list[str]] = {"image": [], text_kind: []}
+        n_lacking = 0  # label files lacking a needed file (one lacking both counts once)
+        for name in label_names:
+            stem = name[:-3]
+            parsed = _parse_stem(stem, layout.version)
+            if parsed is None:
+                continue  # not <hash>_<obj>[_<part>]: cannot be in any split
+            image_id, object_id, part = parsed
+            key = f"{image_id}_{object_id}"
+            if key not in split_keys:
+                continue
+            image = _first([image_id + s for s in IMAGE_SUFFIXES], images)
+            text = (image_id if layout.version == V1 else stem) + ".pkl"
+            if image is None:
+                missing["image"].append(str(self.root / "image" / f"{image_id}.jpg"))
+            if text not in texts:
+                missing[text_kind].append(str(text_dir / text))
+            if image is None or text not in texts:
+                n_lacking += 1
+                continue
+            mask_names = [f"{stem}.npy", f"{key}.npy"] if layout.version == V2 else [f"{key}.npy"]
+            mask = _first(mask_names, masks)
+            items.append(
+                _Item(
+                    key=key,
+                    image_id=image_id,
+                    object_id=object_id,
+                    part=part,
+                    label=str(label_dir / name),
+                    image=str(self.root / "image" / image),
+                    text=str(text_dir / text),
+                    mask=str(mask_dir / mask) if mask else None,
+                )
+            )
+
+        selected = len(items) + n_lacking
+        if selected == 0:
+            examples = ", ".join(label_names[:_MAX_LISTED]) or "none"
+            raise DatasetLayoutError(
+                f"split {self.split!r} of {layout.version} ({len(split_keys)} keys) selects none of "
+                f"the {len(label_names)} label files in {label_dir} (e.g. {examples}); "
+                "check the split name, the version and that these are the dataset's files"
+            )
+        if n_lacking:
+            detail = "; ".join(
+                f"{len(paths)} without {kind} file (e.g. {', '.join(paths[:3])})"
+                for kind, paths in missing.items()
+                if paths
+            )
+            message = (
+                f"{n_lacking} of {selected} label files of split {self.split!r} lack a file "
+                f"they need: {detail}"
+            )
+            if on_missing == "error":
+                raise DatasetLayoutError(message + "; pass on_missing='skip' to skip them")
+            warnings.warn(message + "; skipping them", stacklevel=3)
+            if not items:
+                raise DatasetLayoutError(message + "; no sample is left")
+        return items
+
+    # -- access
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __iter__(self) -> Iterator[Sample]:
+        for i in range(len(self)):
+            yield self[i]
+
+    @property
+    def keys(self) -> list[str]:
+        """The split key of each sample, in index order (repeated for v2 parts)."""
+        return [it.key for it in self._items]
+
+    def __getitem__(self, index: int) -> Sample:
+        n = len(self._items)
+        if not -n <= index < n:
+            raise IndexError(f"index {index} out of range for {self!r} with {n} samples")
+        item = self._items[index]
+        image = _read_image(item.image)
+        if self.version == V1:
+            prompt = "grasp the " + _object_name(load_pickle(item.text), item.object_id, item.text)
+        else:
+            prompt = _instruction_text(load_pickle(item.text), item.text)
+        mask = _read_mask(item.mask, image.shape[:2]) if item.mask else None
+        meta = {
+            "dataset": self.version,
+            "key": item.key,
+            "image_id": item.image_id,
+            "object_id": item.object_id,
+            "part": item.part,
+            "split": self.split,
+            "label_file": item.label,
+            "prompt_kind": "object" if self.version == V1 else "instruction",
+            "present": True,
+        }
+        return Sample(image=image, prompt=prompt, grasps=load_label_file(item.label), mask=mask, meta=meta)
+
+    def __repr__(self) -> str:
+        return f"GraspAnythingDataset({str(self.root)!r}, split={self.split!r}, version={self.version!r})"
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _parse_stem(stem: str, version: str) -> tuple[str, int, str | None] | None:
+    """``<hash>_<obj>`` (v1) or ``<hash>_<obj>_<part>`` (v2) -> (hash, obj, part)."""
+    parts = stem.rsplit("_", 1) if version == V1 else stem.split("_", 2)
+    if len(parts) != (2 if version == V1 else 3) or not parts[1].isdigit():
+        return None
+    return parts[0], int(parts[1]), (parts[2] if version == V2 else None)
+
+
+def _read_image(path: str) -> np.ndarray:
+    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{path}: could not read or decode image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _read_mask(path: str, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        arr = np.load(path, allow_pickle=False)  # no pickle: a mask file cannot run code
+    except Exception as exc:
+        raise ValueError(f"{path}: could not read mask: {exc}") from exc
+    arr = np.squeeze(arr)
+    if arr.ndim != 2:
+        raise ValueError(f"{path}: mask must be 2-D, got shape {arr.shape}")
+    mask = arr != 0
+    if mask.shape != shape:  # nearest: keeps the mask binary
+        mask = cv2.resize(mask.astype(np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+    return mask
+
+
+def _object_name(data: Any, object_id: int, path: str) -> str:
+    """``queries[object_id]`` from a v1 prompt pickle ``(scene prompt, queries)``."""
+    queries = data.get("queries") if isinstance(data, dict) else (
+        data[1] if isinstance(data, (list, tuple)) and len(data) >= 2 else None
+    )
+    try:
+        if isinstance(queries, dict):
+            name = queries[object_id] if object_id in queries else queries[str(object_id)]
+        else:
+            name = queries[object_id]
+    except (KeyError, IndexError, TypeError):
+        raise ValueError(f"{path}: no query for object {object_id} in (scene prompt, queries)") from None
+    text = _first_text(name)
+    if text is None:
+        raise ValueError(f"{path}: query for object {object_id} is not text: {name!r}")
+    return text
+
+
+def _instruction_text(data: Any, path: str) -> str:
+    text = _first_text(data)
+    if text is None:
+        raise ValueError(f"{path}: no instruction sentence found in {type(data).__name__}")
+    return text
+
+
+def _first_text(obj: Any, depth: int = 0) -> str | None:
+    """The first non-empty string in ``obj``: a str, or a list/tuple/dict holding one."""
+    if isinstance(obj, bytes):
+        obj = obj.decode("utf-8", "replace")
+    if isinstance(obj, str):
+        return obj.strip() or None
+    if isinstance(obj, dict):
+        obj = list(obj.values())
+    if isinstance(obj, (list, tuple)) and depth < 3:
+        for item in obj:
+            text = _first_text(item, depth + 1)
+            if text:
+                return text
+    return None
