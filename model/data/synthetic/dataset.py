@@ -42,8 +42,8 @@ HELDOUT_KINDS = ("combination", "template", "synonym")
 # (size, sha256 of content_hash()) of the fixed test splits at the default size and 224 px;
 # checked by the tests, printed by `python -m model.data.synthetic`.
 REFERENCE_HASHES: dict[str, tuple[int, str]] = {
-    "test_seen": (1000, "29563be87c89cf641d92c72e4688e8b3e39680f0f974356fc2d0942877f16d90"),
-    "test_unseen": (1000, "ffc008f8be3b2def96e5cc6c7eee01ef8e84e7edcbeaa87c523f28f199cb93b2"),
+    "test_seen": (1000, "6a9159df4fb292e12ee2e004815b3199dc44679eda4c82df84d9399b8cd2277e"),
+    "test_unseen": (1000, "9aebf5606babba0ce6e84b9f2d15f6183328b4f6bcde5a8eb8bd781ece0b88ae"),
 }
 
 

@@ -1,5 +1,8 @@
 """The synthetic object catalogue: shapes, named parts and the grasps a gripper could take.
 
+A grasp's width (the opening) clears the part with a margin; its height (the jaw size) is
+about half the opening for thin parts, like the rectangles of Cornell and Grasp-Anything.
+
 Every object is drawn in its own frame, in units where its longest extent is about 2
 (x right, y down, like the image). A part is a set of shapes plus the grasps that take
 that part; a grasp always closes ACROSS a thin part (across a handle, not along it).
@@ -98,8 +101,8 @@ def _mug() -> ObjectModel:
     return ObjectModel(
         "mug",
         (
-            Part("body", (_rect(-0.7, -0.7, 0.4, 0.7),), _across_y((-0.55, 0.0, 0.55), -0.15, 1.4, 0.26)),
-            Part("handle", (Shape(handle, thickness=0.16),), _across_y((-0.1, 0.0, 0.1), 0.9, 0.45, 0.18)),
+            Part("body", (_rect(-0.7, -0.7, 0.4, 0.7),), _across_y((-0.55, 0.0, 0.55), -0.15, 1.4, 0.32)),
+            Part("handle", (Shape(handle, thickness=0.16),), _across_y((-0.1, 0.0, 0.1), 0.9, 0.45, 0.22)),
         ),
         ("body", "handle"),
     )
@@ -110,8 +113,8 @@ def _knife() -> ObjectModel:
     return ObjectModel(
         "knife",
         (
-            Part("handle", (_rect(-1.0, -0.12, -0.25, 0.12),), _across_x((-0.8, -0.6, -0.4), 0.0, 0.5, 0.18)),
-            Part("blade", (Shape(blade),), _across_x((0.0, 0.3), -0.02, 0.5, 0.18), METAL),
+            Part("handle", (_rect(-1.0, -0.12, -0.25, 0.12),), _across_x((-0.8, -0.6, -0.4), 0.0, 0.5, 0.24)),
+            Part("blade", (Shape(blade),), _across_x((0.0, 0.3), -0.02, 0.5, 0.24), METAL),
         ),
         ("handle", "blade"),
     )
@@ -121,8 +124,8 @@ def _spoon() -> ObjectModel:
     return ObjectModel(
         "spoon",
         (
-            Part("handle", (_rect(-1.0, -0.08, 0.3, 0.08),), _across_x((-0.7, -0.4, -0.1), 0.0, 0.4, 0.16)),
-            Part("head", (_ellipse(0.6, 0.0, 0.4, 0.27),), _across_x((0.55, 0.7), 0.0, 0.75, 0.2)),
+            Part("handle", (_rect(-1.0, -0.08, 0.3, 0.08),), _across_x((-0.7, -0.4, -0.1), 0.0, 0.4, 0.22)),
+            Part("head", (_ellipse(0.6, 0.0, 0.4, 0.27),), _across_x((0.55, 0.7), 0.0, 0.75, 0.26)),
         ),
         ("handle", "head"),
     )
@@ -136,23 +139,23 @@ def _bottle() -> ObjectModel:
             Part(
                 "body",
                 (_rect(-0.4, -0.2, 0.4, 1.0), Shape(shoulder)),
-                _across_y((0.1, 0.4, 0.7), 0.0, 1.1, 0.3),
+                _across_y((0.1, 0.4, 0.7), 0.0, 1.1, 0.36),
             ),
-            Part("neck", (_rect(-0.15, -0.8, 0.15, -0.4),), _across_y((-0.65, -0.52), 0.0, 0.5, 0.14)),
-            Part("cap", (_rect(-0.19, -1.0, 0.19, -0.8),), _across_y((-0.9,), 0.0, 0.56, 0.14), "darker"),
+            Part("neck", (_rect(-0.15, -0.8, 0.15, -0.4),), _across_y((-0.65, -0.52), 0.0, 0.5, 0.2)),
+            Part("cap", (_rect(-0.19, -1.0, 0.19, -0.8),), _across_y((-0.9,), 0.0, 0.56, 0.18), "darker"),
         ),
         ("body", "neck", "cap"),
     )
 
 
 def _ball() -> ObjectModel:
-    grasps = tuple(Grasp(0.0, 0.0, 1.4, 0.3, a) for a in (0.0, 45.0, 90.0, 135.0))
+    grasps = tuple(Grasp(0.0, 0.0, 1.4, 0.36, a) for a in (0.0, 45.0, 90.0, 135.0))
     return ObjectModel("ball", (Part("ball", (_ellipse(0.0, 0.0, 0.55, 0.55, 32),), grasps),))
 
 
 def _box() -> ObjectModel:
     return ObjectModel(
-        "box", (Part("box", (_rect(-0.9, -0.5, 0.9, 0.5),), _across_x((-0.5, 0.0, 0.5), 0.0, 1.3, 0.3)),)
+        "box", (Part("box", (_rect(-0.9, -0.5, 0.9, 0.5),), _across_x((-0.5, 0.0, 0.5), 0.0, 1.3, 0.36)),)
     )
 
 
@@ -165,7 +168,7 @@ def _banana() -> ObjectModel:
     for deg in (110.0, 90.0, 70.0):
         p = centre + radius * np.array([np.cos(np.radians(deg)), np.sin(np.radians(deg))])
         # The radius points (cos, sin) in (x, y-down); as a screen angle that is -deg.
-        grasps.append(Grasp(p[0], p[1], 0.6, 0.22, -deg))
+        grasps.append(Grasp(p[0], p[1], 0.6, 0.28, -deg))
     return ObjectModel("banana", (Part("banana", (Shape(arc, thickness=0.3),), tuple(grasps)),))
 
 
@@ -173,8 +176,8 @@ def _hammer() -> ObjectModel:
     return ObjectModel(
         "hammer",
         (
-            Part("handle", (_rect(-1.0, -0.09, 0.55, 0.09),), _across_x((-0.7, -0.4, -0.1), 0.0, 0.45, 0.18)),
-            Part("head", (_rect(0.55, -0.45, 0.95, 0.45),), _across_y((-0.25, 0.25), 0.75, 0.65, 0.2), DARK_METAL),
+            Part("handle", (_rect(-1.0, -0.09, 0.55, 0.09),), _across_x((-0.7, -0.4, -0.1), 0.0, 0.45, 0.24)),
+            Part("head", (_rect(0.55, -0.45, 0.95, 0.45),), _across_y((-0.25, 0.25), 0.75, 0.65, 0.26), DARK_METAL),
         ),
         ("handle", "head"),
     )
@@ -184,7 +187,7 @@ def _pen() -> ObjectModel:
     return ObjectModel(
         "pen",
         (
-            Part("barrel", (_rect(-1.0, -0.1, 0.6, 0.1),), _across_x((-0.6, -0.3, 0.0, 0.3), 0.0, 0.45, 0.16)),
+            Part("barrel", (_rect(-1.0, -0.1, 0.6, 0.1),), _across_x((-0.6, -0.3, 0.0, 0.3), 0.0, 0.45, 0.22)),
             Part("cap", (_rect(0.6, -0.12, 1.0, 0.12),), (), "darker"),
         ),
     )
