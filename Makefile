@@ -10,21 +10,30 @@ PIP := $(PY) -m pip
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
 SHEET ?= docs/contact_sheet.png
+MODEL_DIR ?= models/default
+EVAL_JSON ?= $(MODEL_DIR)/evaluation.json
+RUN_DIR ?= runs/default
+REGRESSION_DIR ?= models/regression
+BUNDLE_DIR ?= bundles/default
+TRAIN_ARGS ?=
 
-.PHONY: help install test sheet bench-data lock clean
+.PHONY: help install test sheet bench-data lock clean model evaluate bundle
 
 help:
-	@echo "make install     create $(VENV) with torch (CPU) and the train and dev extras"
+	@echo "make install     create $(VENV) with torch (CPU) and the train, serve and dev extras"
 	@echo "make test        install, then run the whole test suite (what CI runs)"
 	@echo "make sheet       install, then render a contact sheet of the synthetic test set to $(SHEET)"
 	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
+	@echo "make model       train the default model from scratch on 2 CPU cores (<= 90 min) into $(RUN_DIR)"
+	@echo "make evaluate    evaluate $(MODEL_DIR)/model.pt on the fixed test splits into EVAL_JSON=$(EVAL_JSON)"
+	@echo "make bundle      export $(MODEL_DIR)/model.pt as an ONNX model bundle into BUNDLE_DIR=$(BUNDLE_DIR)"
 	@echo "make lock        re-lock the runtime (serve) dependencies into requirements/serve.lock"
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q $(TORCH_PIN)
-	$(PIP) install -q -e '.[train,dev]'
+	$(PIP) install -q -e '.[train,serve,dev]'
 	touch $@
 
 install: $(VENV)/.installed
@@ -37,6 +46,15 @@ sheet: install
 
 bench-data: install
 	$(PY) bench/synthetic_speed.py --count 10000 --image-size 224 --workers 2
+
+model: install
+	$(PY) -m model.train --set run_dir=$(RUN_DIR) $(TRAIN_ARGS)
+
+evaluate: install
+	$(PY) -m model.evaluate --checkpoint $(MODEL_DIR)/model.pt --regression $(REGRESSION_DIR)/model.pt --json $(EVAL_JSON)
+
+bundle: install
+	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR)
 
 lock: install
 	$(PIP) install -q pip-tools

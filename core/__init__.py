@@ -4,7 +4,7 @@ numpy only."""
 
 from .encoding import GRASP_VECTOR_SIZE, GraspEncoding, InputTransform
 from .grasp import Grasp, angle_difference, iou, is_success
-from .metrics import harmonic_mean, seen_unseen_summary, success_rate
+from .metrics import auroc, harmonic_mean, seen_unseen_summary, success_rate
 
 __all__ = [
     "GRASP_VECTOR_SIZE",
@@ -12,6 +12,7 @@ __all__ = [
     "GraspEncoding",
     "InputTransform",
     "angle_difference",
+    "auroc",
     "harmonic_mean",
     "iou",
     "is_success",

@@ -20,18 +20,20 @@ GRASP_VECTOR_SIZE = 6
 
 @dataclass(frozen=True)
 class GraspEncoding:
-    """Grasp <-> vector ``[x, y, w, h, cos 2a, sin 2a]``, each about in [-1, 1].
+    """Grasp <-> vector ``[x, y, w, h, cos 2a, sin 2a]``, each about in [-2, 2].
 
     - centre: ``2 x / W - 1`` and ``2 y / H - 1`` (the input's edges at -1 and +1);
-    - size: ``(w / L - size_mean) / size_std`` with ``L = max(W, H)``, standardised because
-      grasps are small against the image (a plain ``2 w / L - 1`` would sit near -1);
+    - size: ``(ln(w / L) - log_size_mean) / log_size_std`` with ``L = max(W, H)``: in logs,
+      because IoU judges sizes relative to themselves (a 50% error costs the same for a
+      thin handle's grasp as for a box's), and a decoded size is always positive;
     - angle: ``(cos 2a, sin 2a)``, so a rectangle and the same one turned by 180 degrees
       have one vector and there is no jump at +-90 degrees.
     """
 
-    size_mean: float = 0.15
-    size_std: float = 0.10
-    name: str = "xy-wh-cos2a-sin2a/v1"
+    log_size_mean: float = -2.5  # ln(0.082): grasps are 3-20% of the image side
+    log_size_std: float = 0.5
+    min_size: float = 1e-3  # pixels; a zero size is encoded as this (the log needs > 0)
+    name: str = "xy-logwh-cos2a-sin2a/v1"
 
     def encode(self, grasps: Sequence[Grasp], image_size: tuple[int, int]) -> np.ndarray:
         """(N, 6) float32 vectors of ``grasps`` in an image of ``image_size = (W, H)``."""
@@ -43,23 +45,25 @@ class GraspEncoding:
             out[i] = (
                 2.0 * g.x / w_img - 1.0,
                 2.0 * g.y / h_img - 1.0,
-                (g.width / side - self.size_mean) / self.size_std,
-                (g.height / side - self.size_mean) / self.size_std,
+                (math.log(max(g.width, self.min_size) / side) - self.log_size_mean) / self.log_size_std,
+                (math.log(max(g.height, self.min_size) / side) - self.log_size_mean) / self.log_size_std,
                 math.cos(a),
                 math.sin(a),
             )
         return out
 
     def decode(self, vectors: np.ndarray, image_size: tuple[int, int]) -> list[Grasp]:
-        """Grasps from (N, 6) vectors; sizes are clipped at 0 and the angle vector need not
-        be of unit length (the model's output is not)."""
+        """Grasps from (N, 6) vectors; the angle vector need not be of unit length (the
+        model's output is not). Sizes are kept in [min_size, 4 image sides]: the cap tames
+        exp of a wild output, the floor keeps a very negative one from underflowing to 0."""
         v = np.asarray(vectors, dtype=np.float64).reshape(-1, GRASP_VECTOR_SIZE)
         w_img, h_img = image_size
         side = max(w_img, h_img)
         x = (v[:, 0] + 1.0) * 0.5 * w_img
         y = (v[:, 1] + 1.0) * 0.5 * h_img
-        w = np.maximum(v[:, 2] * self.size_std + self.size_mean, 0.0) * side
-        h = np.maximum(v[:, 3] * self.size_std + self.size_mean, 0.0) * side
+        log_lo, log_hi = math.log(self.min_size / side), math.log(4.0)
+        w = np.exp(np.clip(v[:, 2] * self.log_size_std + self.log_size_mean, log_lo, log_hi)) * side
+        h = np.exp(np.clip(v[:, 3] * self.log_size_std + self.log_size_mean, log_lo, log_hi)) * side
         angle = np.degrees(np.arctan2(v[:, 5], v[:, 4])) * 0.5
         return [Grasp(*row) for row in zip(x, y, w, h, angle)]
 
@@ -71,10 +75,16 @@ ResizeMode = Literal["letterbox", "resize"]
 class InputTransform:
     """The map from an original image of ``image_size = (W, H)`` to the square model input.
 
-    Coordinates are continuous pixels: pixel ``i`` covers ``[i, i + 1)``. ``letterbox``
-    scales uniformly and pads the short side equally on both ends (rectangles stay
-    rectangles); ``resize`` stretches each axis on its own (see ``Grasp.transformed`` for
-    what that does to a rotated rectangle).
+    The image operation is a resize to ``resized_size`` then a paste at the integer
+    ``offset`` into a square of ``input_size`` (``apply``); the rectangles follow it exactly
+    through ``to_model`` / ``to_image``. Coordinates are continuous pixels: pixel ``i``
+    covers ``[i, i + 1)``, so the resize maps ``x -> x * resized / original`` (OpenCV's
+    half-pixel convention).
+
+    - ``letterbox``: the long side fills the input, the aspect ratio is kept up to rounding
+      the resized size to whole pixels, the short side is padded equally on both ends;
+    - ``resize``: each axis is stretched on its own (see ``Grasp.transformed`` for what that
+      does to a rotated rectangle).
     """
 
     image_size: tuple[int, int]
@@ -89,20 +99,23 @@ class InputTransform:
             raise ValueError(f"mode must be 'letterbox' or 'resize', got {self.mode!r}")
 
     @property
-    def scale(self) -> tuple[float, float]:
+    def resized_size(self) -> tuple[int, int]:
+        """(width, height) of the image once resized, before padding."""
         w, h = self.image_size
         if self.mode == "resize":
-            return self.input_size / w, self.input_size / h
+            return self.input_size, self.input_size
         s = min(self.input_size / w, self.input_size / h)
-        return s, s
+        return max(1, min(self.input_size, round(w * s))), max(1, min(self.input_size, round(h * s)))
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        (w, h), (rw, rh) = self.image_size, self.resized_size
+        return rw / w, rh / h
 
     @property
     def offset(self) -> tuple[float, float]:
-        if self.mode == "resize":
-            return 0.0, 0.0
-        w, h = self.image_size
-        sx, sy = self.scale
-        return (self.input_size - w * sx) / 2.0, (self.input_size - h * sy) / 2.0
+        rw, rh = self.resized_size
+        return float((self.input_size - rw) // 2), float((self.input_size - rh) // 2)
 
     def to_model(self, grasp: Grasp) -> Grasp:
         """A grasp in original-image pixels -> the same grasp in model-input pixels."""
@@ -123,3 +136,33 @@ class InputTransform:
         return np.array(
             [[sx, 0.0, ox + 0.5 * (sx - 1.0)], [0.0, sy, oy + 0.5 * (sy - 1.0)]], dtype=np.float64
         )
+
+    def apply(self, image: np.ndarray, fill: int = 128) -> np.ndarray:
+        """The model-input image (S, S, C) uint8 from an (H, W, C) uint8 image: resize (area
+        averaging when shrinking) and paste at ``offset`` on a ``fill`` background.
+
+        Needs OpenCV, which both the service and the trainer install (core itself needs
+        numpy only)."""
+        import cv2
+
+        h, w = image.shape[:2]
+        if (w, h) != tuple(self.image_size):
+            raise ValueError(f"image is {w}x{h}, this transform is for {self.image_size[0]}x{self.image_size[1]}")
+        rw, rh = self.resized_size
+        # INTER_AREA only when no axis grows: with one axis shrinking and the other growing,
+        # OpenCV's INTER_AREA shifts the shrinking axis by up to half an output pixel
+        shrink = rw <= w and rh <= h
+        resized = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        if (rw, rh) == (self.input_size, self.input_size):
+            return resized.reshape((rh, rw) + image.shape[2:])  # cv2 drops a 1-channel axis
+        out = np.full((self.input_size, self.input_size) + image.shape[2:], fill, dtype=image.dtype)
+        ox, oy = (int(v) for v in self.offset)
+        out[oy : oy + rh, ox : ox + rw] = resized.reshape(rh, rw, *image.shape[2:])
+        return out
+
+
+def normalise_images(images: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
+    """(B, S, S, 3) uint8 RGB -> (B, 3, S, S) float32, ``(pixel / 255 - mean) / std``."""
+    x = images.astype(np.float32) * np.float32(1.0 / 255.0)
+    x = (x - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+    return np.ascontiguousarray(x.transpose(0, 3, 1, 2))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Iterable
 
+import numpy as np
+
 
 def success_rate(decisions: Iterable[bool]) -> float:
     """Share of successes; an empty list is an error, not 0, so a broken split is noticed."""
@@ -26,3 +28,24 @@ def seen_unseen_summary(seen: Iterable[bool], unseen: Iterable[bool]) -> dict[st
     seen, unseen = list(seen), list(unseen)
     s, u = success_rate(seen), success_rate(unseen)
     return {"seen": s, "unseen": u, "H": harmonic_mean(s, u), "n_seen": len(seen), "n_unseen": len(unseen)}
+
+
+def auroc(scores: Iterable[float], labels: Iterable[bool]) -> float:
+    """Area under the ROC curve: the chance that a random positive scores above a random
+    negative (ties count half), by the rank-sum formula."""
+    s = np.asarray(list(scores), dtype=np.float64)
+    y = np.asarray(list(labels), dtype=bool)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        raise ValueError(f"auroc needs both classes, got {n_pos} positives and {n_neg} negatives")
+    order = np.argsort(s, kind="mergesort")
+    ranks = np.empty(len(s))
+    sorted_s = s[order]
+    i = 0
+    while i < len(s):  # average ranks over ties
+        j = i
+        while j + 1 < len(s) and sorted_s[j + 1] == sorted_s[i]:
+            j += 1
+        ranks[order[i : j + 1]] = 0.5 * (i + j) + 1
+        i = j + 1
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))

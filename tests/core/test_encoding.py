@@ -57,17 +57,45 @@ class TestGraspEncoding:
     def test_vector_size(self):
         assert GRASP_VECTOR_SIZE == 6
 
+    def test_defaults_and_name(self):
+        assert (self.enc.log_size_mean, self.enc.log_size_std, self.enc.min_size) == (-2.5, 0.5, 1e-3)
+        assert self.enc.name == "xy-logwh-cos2a-sin2a/v1"
+
     def test_encode_shape_and_dtype(self):
         out = self.enc.encode([Grasp(1, 2, 3, 4, 5), Grasp(6, 7, 8, 9, 10)], (100, 50))
         assert out.shape == (2, 6)
         assert out.dtype == np.float32
         assert self.enc.encode([], (100, 50)).shape == (0, 6)
 
+    # image 200 x 100, L = 200: centre (100, 50) -> (0, 0);
+    # w 30 -> (ln(30/200) + 2.5) / 0.5 = (-1.8971200 + 2.5) / 0.5 = 1.2057600;
+    # h 15 -> (ln(15/200) + 2.5) / 0.5 = (-2.5902672 + 2.5) / 0.5 = -0.1805343;
+    # angle 45 -> (cos 90, sin 90) = (0, 1)
+    HAND_VECTOR = [0, 0, 1.2057600, -0.1805343, 0, 1]
+
     def test_encode_by_hand(self):
-        # image 200 x 100, L = 200: centre -> (0, 0); w 30 -> (0.15 - 0.15)/0.1 = 0;
-        # h 15 -> (0.075 - 0.15)/0.1 = -0.75; angle 45 -> (cos 90, sin 90) = (0, 1)
         out = self.enc.encode([Grasp(100, 50, 30, 15, 45)], (200, 100))
-        np.testing.assert_allclose(out[0], [0, 0, 0, -0.75, 0, 1], atol=1e-6)
+        np.testing.assert_allclose(out[0], self.HAND_VECTOR, atol=1e-6)
+
+    def test_encode_by_hand_round_numbers(self):
+        # w = L e^-2 -> +1, h = L e^-2.5 (the mean) -> 0, h = L e^-3.5 -> -2
+        out = self.enc.encode([Grasp(0, 0, 200 * math.exp(-2.0), 200 * math.exp(-3.5), 0)], (200, 100))
+        np.testing.assert_allclose(out[0, 2:4], [1.0, -2.0], atol=1e-6)
+        out = self.enc.encode([Grasp(0, 0, 1, 50 * math.exp(-2.5), 0)], (50, 30))
+        assert out[0, 3] == pytest.approx(0.0, abs=1e-6)
+
+    def test_size_is_relative_to_the_long_side(self):
+        # L = max(W, H): a 20 x 40 grasp in 100 x 200 codes like a 10 x 20 one in 50 x 100
+        a = self.enc.encode([Grasp(10, 10, 20, 40, 0)], (100, 200))
+        b = self.enc.encode([Grasp(5, 5, 10, 20, 0)], (50, 100))
+        np.testing.assert_allclose(a[0, 2:4], b[0, 2:4], atol=1e-6)
+
+    @pytest.mark.parametrize("w", [0.5, 3.0, 40.0, 700.0])
+    def test_doubling_a_size_adds_the_same_step(self, w):
+        # in logs: w -> 2 w adds ln 2 / std to the code, whatever w is
+        out = self.enc.encode([Grasp(0, 0, w, w, 0), Grasp(0, 0, 2 * w, 4 * w, 0)], (800, 600))
+        step = math.log(2.0) / self.enc.log_size_std
+        np.testing.assert_allclose(out[1, 2:4] - out[0, 2:4], [step, 2 * step], atol=1e-5)
 
     def test_encode_image_edges_at_minus_and_plus_one(self):
         out = self.enc.encode([Grasp(0, 0, 1, 1, 0), Grasp(200, 100, 1, 1, 0)], (200, 100))
@@ -87,12 +115,14 @@ class TestGraspEncoding:
         assert np.abs(out[0] - out[1]).max() < 0.01
 
     def test_decode_by_hand(self):
-        (g,) = self.enc.decode(np.array([[0, 0, 0, -0.75, 0, 1]]), (200, 100))
-        assert (g.x, g.y, g.width, g.height, g.angle) == pytest.approx((100, 50, 30, 15, 45))
+        # the inverse: 200 * exp(1.2057600 * 0.5 - 2.5) = 30, 200 * exp(-0.1805343 * 0.5 - 2.5) = 15
+        (g,) = self.enc.decode(np.array([self.HAND_VECTOR]), (200, 100))
+        assert (g.x, g.y, g.width, g.height, g.angle) == pytest.approx((100, 50, 30, 15, 45), rel=1e-6)
 
     def test_decode_accepts_a_flat_vector_and_float32(self):
+        # size code 0 is the mean: 100 * e^-2.5 = 8.2084999
         (g,) = self.enc.decode(np.array([0, 0, 0, 0, 1, 0], dtype=np.float32), (100, 100))
-        assert (g.x, g.y, g.width, g.height, g.angle) == pytest.approx((50, 50, 15, 15, 0))
+        assert (g.x, g.y, g.width, g.height, g.angle) == pytest.approx((50, 50, 8.2084999, 8.2084999, 0))
         assert self.enc.decode(np.zeros((0, 6)), (10, 10)) == []
 
     @pytest.mark.parametrize("scale", [1e-3, 0.2, 1.0, 3.0, 1e3])
@@ -113,23 +143,96 @@ class TestGraspEncoding:
         (g,) = self.enc.decode(np.array([[0, 0, 0, 0, 0, 0]]), (100, 100))
         assert -90.0 < g.angle <= 90.0
 
-    def test_decode_clips_negative_sizes_to_zero(self):
-        # (-5 * 0.1 + 0.15) < 0 -> 0
-        (g,) = self.enc.decode(np.array([[0, 0, -5.0, -1.5 - 1e-6, 1, 0]]), (100, 80))
-        assert g.width == 0.0
-        assert g.height == 0.0
+    @PROPS
+    @given(
+        image_sizes,
+        st.floats(**finite),
+        st.floats(**finite),
+        st.floats(-1e4, 1e4, **finite),
+        st.floats(-1e4, 1e4, **finite),
+    )
+    def test_any_finite_size_output_decodes_to_a_positive_size(self, image_size, vw, vh, c, s):
+        # negative codes included (the old linear code clipped those to 0): exp never gives
+        # <= 0, a wild negative output is floored at min_size (no underflow to 0), a wild
+        # positive one capped at 4 sides
+        (g,) = self.enc.decode(np.array([[0, 0, vw, vh, c, s]]), image_size)
+        cap = 4.0 * max(image_size) * (1 + 1e-12)
+        for size in (g.width, g.height):
+            assert math.isfinite(size)
+            assert size > 0.0
+            assert self.enc.min_size * (1 - 1e-9) <= size <= cap
 
-    def test_decode_custom_size_statistics(self):
-        enc = GraspEncoding(size_mean=0.2, size_std=0.05)
+    @pytest.mark.parametrize("v", [-5.0, -20.0, -1e3, -1e6, -1e300])
+    def test_decode_negative_codes_are_small_but_positive(self, v):
+        (g,) = self.enc.decode(np.array([[0, 0, v, v, 1, 0]]), (100, 80))
+        assert 0.0 < g.width == g.height <= 100 * math.exp(-5.0 * 0.5 - 2.5) * (1 + 1e-12)
+        assert g.width >= self.enc.min_size * (1 - 1e-9)
+
+    @pytest.mark.parametrize("v", [8.0, 50.0, 1e6, 1e300])
+    def test_decode_caps_a_huge_size_at_4_sides(self, v):
+        # (ln 4 + 2.5) / 0.5 = 7.77: any code above decodes to 4 L
+        (g,) = self.enc.decode(np.array([[0, 0, v, v, 1, 0]]), (100, 80))
+        assert (g.width, g.height) == pytest.approx((400.0, 400.0))
+
+    def test_decode_just_below_the_cap_is_not_capped(self):
+        v = (math.log(4.0) + 2.5) / 0.5
+        (g,) = self.enc.decode(np.array([[0, 0, v - 0.01, v, 1, 0]]), (100, 80))
+        assert g.width == pytest.approx(400.0 * math.exp(-0.005))
+        assert g.height == pytest.approx(400.0)
+
+    @pytest.mark.parametrize("image_size", [(8, 8), (200, 100), (4000, 3000)])
+    def test_zero_width_grasp_encodes_finitely_and_decodes_to_min_size(self, image_size):
+        side = max(image_size)
+        out = self.enc.encode([Grasp(4, 4, 0.0, 0.0, 0), Grasp(4, 4, 1e-6, 5, 0)], image_size)
+        assert np.isfinite(out).all()
+        want = (math.log(1e-3 / side) + 2.5) / 0.5  # zero (and anything below min_size) codes as min_size
+        np.testing.assert_allclose(out[:, 2], [want, want], rtol=1e-6)
+        np.testing.assert_allclose(out[0, 3], want, rtol=1e-6)
+        back = self.enc.decode(out, image_size)
+        for g in back:
+            assert g.width == pytest.approx(1e-3, rel=1e-5)
+        assert back[0].height == pytest.approx(1e-3, rel=1e-5)
+        assert back[1].height == pytest.approx(5.0, rel=1e-6)
+
+    def test_custom_min_size(self):
+        enc = GraspEncoding(min_size=0.5)
+        out = enc.encode([Grasp(4, 4, 0.0, 0.25, 0)], (100, 100))
+        np.testing.assert_allclose(out[0, 2:4], [(math.log(0.005) + 2.5) / 0.5] * 2, rtol=1e-6)
+        (g,) = enc.decode(np.array([[0, 0, -1e3, 0, 1, 0]]), (100, 100))
+        assert g.width == pytest.approx(0.5)
+
+    def test_custom_log_size_statistics(self):
+        enc = GraspEncoding(log_size_mean=-2.0, log_size_std=0.25)
+        # image 100 x 50, L = 100: w = 100 exp(1 * 0.25 - 2) = 17.377394, h = 100 exp(-1 * 0.25 - 2) = 10.539922
         (g,) = enc.decode(np.array([[0, 0, 1.0, -1.0, 1, 0]]), (100, 50))
-        assert (g.width, g.height) == pytest.approx((25.0, 15.0))
+        assert (g.width, g.height) == pytest.approx((17.377394, 10.539922), rel=1e-6)
+        out = enc.encode([g], (100, 50))
+        np.testing.assert_allclose(out[0, 2:4], [1.0, -1.0], atol=1e-5)
+        # the default statistics code the same grasp differently: (ln 0.17377 + 2.5) / 0.5 = 1.5
+        np.testing.assert_allclose(self.enc.encode([g], (100, 50))[0, 2:4], [1.5, 0.5], atol=1e-5)
 
     @PROPS
-    @given(image_and_grasp())
+    @given(
+        image_and_grasp(min_size=1e-3),
+        st.floats(-4.0, -1.0, **finite),
+        st.floats(0.2, 2.0, **finite),
+    )
+    def test_round_trip_custom_log_size_statistics(self, case, mean, std):
+        image_size, g = case
+        enc = GraspEncoding(log_size_mean=mean, log_size_std=std)
+        (back,) = enc.decode(enc.encode([g], image_size), image_size)
+        assert_same_grasp(back, g, tol_px=5e-3)
+        assert (back.width, back.height) == pytest.approx((g.width, g.height), rel=1e-5)
+
+    @PROPS
+    @given(image_and_grasp(min_size=1e-3))
     def test_round_trip(self, case):
+        # sizes from min_size up to L (below min_size see the zero-width test); the float32
+        # vector keeps sizes to ~1e-7 relative, i.e. < 1e-3 px at L = 4000
         image_size, g = case
         (back,) = self.enc.decode(self.enc.encode([g], image_size), image_size)
         assert_same_grasp(back, g, tol_px=1e-3)
+        assert (back.width, back.height) == pytest.approx((g.width, g.height), rel=2e-6)
 
     @PROPS
     @given(image_sizes, st.floats(-1e-3, 1e-3, **finite))
@@ -142,6 +245,22 @@ class TestGraspEncoding:
 
 
 # --------------------------------------------------------------------------- InputTransform
+#
+# The rule under test: letterbox scales by s = min(S / W, S / H), resizes the image to the
+# WHOLE-pixel size (rw, rh) = (round(W s), round(H s)) (at least 1 pixel) and pastes it at
+# the integer offset ((S - rw) // 2, (S - rh) // 2); the rectangles follow through the
+# per-axis scale (rw / W, rh / H), which may differ from s by rounding.
+
+
+def letterbox_s(image_size: tuple[int, int], input_size: int) -> float:
+    w, h = image_size
+    return min(input_size / w, input_size / h)
+
+
+def max_angle_change_deg(sx: float, sy: float) -> float:
+    """The most a direction turns under diag(sx, sy): atan(|r - 1| / (2 sqrt r)), r = sy / sx."""
+    r = sy / sx
+    return math.degrees(math.atan(abs(r - 1.0) / (2.0 * math.sqrt(r))))
 
 
 class TestInputTransformBasics:
@@ -159,8 +278,9 @@ class TestInputTransformBasics:
     def test_letterbox_by_hand(self):
         t = InputTransform((640, 480), 224, "letterbox")
         # s = min(224/640, 224/480) = 0.35; 480 * 0.35 = 168 -> pad (224 - 168)/2 = 28 top and bottom
+        assert t.resized_size == (224, 168)
+        assert t.offset == (0.0, 28.0)
         assert t.scale == pytest.approx((0.35, 0.35))
-        assert t.offset == pytest.approx((0.0, 28.0))
         g = t.to_model(Grasp(320, 240, 100, 40, 30))
         assert (g.x, g.y, g.width, g.height, g.angle) == pytest.approx((112, 112, 35, 14, 30))
         top_left = t.to_model(Grasp(0, 0, 1, 1, 0))
@@ -168,13 +288,45 @@ class TestInputTransformBasics:
         assert (top_left.x, top_left.y) == pytest.approx((0, 28))
         assert (bottom_right.x, bottom_right.y) == pytest.approx((224, 196))
 
+    @pytest.mark.parametrize(
+        "image_size, input_size, resized, offset",
+        [
+            # 479 * 224/641 = 167.39 -> 167; (224 - 167) // 2 = 28 (one more pixel of padding below)
+            ((641, 479), 224, (224, 167), (0.0, 28.0)),
+            # 333 * 0.448 = 149.18 -> 149; (224 - 149) // 2 = 37
+            ((500, 333), 224, (224, 149), (0.0, 37.0)),
+            ((333, 500), 224, (149, 224), (37.0, 0.0)),
+            # enlarging: 89 * 224/121 = 164.76 -> 165
+            ((121, 89), 224, (224, 165), (0.0, 29.0)),
+            # a sliver is kept at one pixel: 16/1000 rounds to 0 -> 1, (16 - 1) // 2 = 7
+            ((1000, 1), 16, (16, 1), (0.0, 7.0)),
+            ((64, 64), 32, (32, 32), (0.0, 0.0)),
+        ],
+    )
+    def test_letterbox_rounds_to_whole_pixels_by_hand(self, image_size, input_size, resized, offset):
+        t = InputTransform(image_size, input_size, "letterbox")
+        assert t.resized_size == resized
+        assert all(isinstance(v, int) for v in t.resized_size)
+        assert t.offset == offset
+        assert t.scale == (resized[0] / image_size[0], resized[1] / image_size[1])
+
+    def test_letterbox_rounding_shows_in_the_scale(self):
+        t = InputTransform((641, 479), 224, "letterbox")
+        sx, sy = t.scale
+        assert sx == 224 / 641 and sy == 167 / 479 and sx != sy
+        # the image's bottom-right corner lands on the pasted region's corner, a whole pixel
+        br = t.to_model(Grasp(641, 479, 1, 1, 0))
+        assert (br.x, br.y) == pytest.approx((224.0, 28.0 + 167.0), abs=1e-9)
+
     def test_letterbox_portrait_pads_left_and_right(self):
         t = InputTransform((300, 600), 100, "letterbox")
+        assert t.resized_size == (50, 100)
         assert t.scale == pytest.approx((1 / 6, 1 / 6))
-        assert t.offset == pytest.approx((25.0, 0.0))
+        assert t.offset == (25.0, 0.0)
 
     def test_resize_by_hand(self):
         t = InputTransform((640, 480), 224, "resize")
+        assert t.resized_size == (224, 224)
         assert t.scale == pytest.approx((0.35, 224 / 480))
         assert t.offset == (0.0, 0.0)
         whole = t.to_model(Grasp(320, 240, 640, 480, 0))
@@ -221,38 +373,81 @@ class TestInputTransformProperties:
         assert_same_grasp(t.to_model(t.to_image(q)), q, tol_px=1e-6, angle_tol=1e-7)
 
     @PROPS
+    @given(non_square_sizes, st.integers(16, 1024))
+    def test_letterbox_resized_size_and_offset_rule(self, image_size, input_size):
+        t = InputTransform(image_size, input_size, "letterbox")
+        s = letterbox_s(image_size, input_size)
+        (w, h), (rw, rh) = image_size, t.resized_size
+        assert isinstance(rw, int) and isinstance(rh, int)
+        assert 1 <= rw <= input_size and 1 <= rh <= input_size
+        assert max(rw, rh) == input_size  # the long side fills the input
+        for n, r in ((w, rw), (h, rh)):
+            if n * s >= 0.5:
+                assert abs(r - n * s) <= 0.5 + 1e-9  # rounded to the nearest whole pixel
+            else:
+                assert r == 1  # a sliver keeps one pixel
+        assert t.scale == (rw / w, rh / h)
+        ox, oy = t.offset
+        assert (ox, oy) == ((input_size - rw) // 2, (input_size - rh) // 2)
+        assert ox == int(ox) and oy == int(oy)
+        # the padding is split equally, the odd pixel (if any) after the image
+        for o, r in ((ox, rw), (oy, rh)):
+            assert 0 <= (input_size - r - o) - o <= 1
+
+    @PROPS
     @given(transform_and_grasp(modes=("letterbox",)))
-    def test_letterbox_keeps_the_rectangle_shape(self, case):
+    def test_letterbox_keeps_the_rectangle_shape_up_to_rounding(self, case):
         t, g = case
+        (w, h), s = t.image_size, letterbox_s(t.image_size, t.input_size)
+        sx, sy = t.scale
+        # each axis's scale is s up to half a pixel over the side (unless a sliver was padded to 1 px)
+        if w * s >= 0.5:
+            assert abs(sx - s) <= 0.5 / w + 1e-12
+        if h * s >= 0.5:
+            assert abs(sy - s) <= 0.5 / h + 1e-12
+        lo, hi = min(sx, sy) * (1 - 1e-9), max(sx, sy) * (1 + 1e-9)
         m = t.to_model(g)
-        s = t.scale[0]
-        assert t.scale[0] == t.scale[1]
+        assert lo * g.width <= m.width <= hi * g.width
+        assert lo * g.height <= m.height <= hi * g.height
+        assert m.area == pytest.approx(g.area * sx * sy, rel=1e-9)
+        assert (m.x, m.y) == pytest.approx((g.x * sx + t.offset[0], g.y * sy + t.offset[1]), rel=1e-12, abs=1e-9)
+        assert angle_mod180_diff(m.angle, g.angle) <= max_angle_change_deg(sx, sy) + 1e-7
+
+    @pytest.mark.parametrize("image_size, input_size", [((640, 480), 224), ((300, 600), 100), ((1280, 720), 256)])
+    @pytest.mark.parametrize("angle", [-60.0, 0.0, 33.0, 90.0])
+    def test_letterbox_keeps_the_shape_exactly_when_no_rounding(self, image_size, input_size, angle):
+        t = InputTransform(image_size, input_size, "letterbox")
+        s = letterbox_s(image_size, input_size)
+        assert t.scale == pytest.approx((s, s), rel=1e-12)
+        g = Grasp(image_size[0] / 3, image_size[1] / 4, 50, 20, angle)
+        m = t.to_model(g)
         assert m.width == pytest.approx(s * g.width, rel=1e-9)
         assert m.height == pytest.approx(s * g.height, rel=1e-9)
-        assert m.width / m.height == pytest.approx(g.width / g.height, rel=1e-9)
-        assert angle_mod180_diff(m.angle, g.angle) < 1e-9
+        assert angle_mod180_diff(m.angle, g.angle) < 1e-7
 
     @PROPS
     @given(non_square_sizes, st.integers(16, 1024))
     def test_letterbox_centres_the_image_and_fits_it(self, image_size, input_size):
         t = InputTransform(image_size, input_size, "letterbox")
         w, h = image_size
+        (rw, rh), (ox, oy) = t.resized_size, t.offset
         whole = t.to_model(Grasp(w / 2, h / 2, w, h, 0))
         n = float(input_size)
-        assert (whole.x, whole.y) == pytest.approx((n / 2, n / 2))
-        # the long side fills the input, the short one fits inside with equal padding
+        # the whole image becomes the pasted rectangle, centred up to half a pixel
+        assert (whole.x, whole.y) == pytest.approx((ox + rw / 2, oy + rh / 2))
+        assert abs(whole.x - n / 2) <= 0.5 + 1e-9 and abs(whole.y - n / 2) <= 0.5 + 1e-9
+        assert (whole.width, whole.height) == pytest.approx((rw, rh))
         assert max(whole.width, whole.height) == pytest.approx(n)
-        assert min(whole.width, whole.height) <= n * (1 + 1e-12)
         corners = whole.corners()
         assert corners.min() >= -1e-9 and corners.max() <= n + 1e-9
-        ox, oy = t.offset
-        assert min(ox, oy) == pytest.approx(0.0, abs=1e-9)
+        assert min(ox, oy) == 0.0
 
     @PROPS
     @given(non_square_sizes, st.integers(16, 1024))
     def test_resize_fills_the_input(self, image_size, input_size):
         t = InputTransform(image_size, input_size, "resize")
         w, h = image_size
+        assert t.resized_size == (input_size, input_size)
         whole = t.to_model(Grasp(w / 2, h / 2, w, h, 0))
         n = float(input_size)
         assert (whole.x, whole.y, whole.width, whole.height) == pytest.approx((n / 2, n / 2, n, n))
@@ -295,3 +490,144 @@ class TestInputTransformProperties:
         )
         # pixel (0, 0)'s centre lands on the same point as continuous (0.5, 0.5)
         np.testing.assert_allclose(t.pixel_matrix() @ [0, 0, 1] + 0.5, [0.5 * s, 28 + 0.5 * s], atol=1e-12)
+
+    def test_pixel_matrix_uses_the_rounded_scales(self):
+        t = InputTransform((641, 479), 224, "letterbox")
+        sx, sy = 224 / 641, 167 / 479
+        np.testing.assert_allclose(
+            t.pixel_matrix(), [[sx, 0, 0.5 * (sx - 1)], [0, sy, 28 + 0.5 * (sy - 1)]], atol=1e-12
+        )
+
+
+# --------------------------------------------------------------------------- InputTransform.apply
+
+cv2 = pytest.importorskip("cv2")
+
+# (image_size, input_size, mode): shrinking, enlarging, rounding that makes sx != sy,
+# portrait, and a stretch that shrinks one axis and enlarges the other
+APPLY_CASES = [
+    ((640, 480), 224, "letterbox"),
+    ((641, 479), 224, "letterbox"),
+    ((333, 500), 128, "letterbox"),
+    ((121, 89), 224, "letterbox"),
+    ((640, 480), 224, "resize"),
+    # one axis shrinks, the other grows: OpenCV's INTER_AREA would shift x by ~0.17 px here
+    # (~0.4 px for 1920 x 100), so apply must use INTER_LINEAR for it
+    ((300, 100), 128, "resize"),
+    ((1920, 100), 224, "resize"),
+]
+
+
+def random_image(image_size, channels=3, seed=0) -> np.ndarray:
+    w, h = image_size
+    shape = (h, w) if channels is None else (h, w, channels)
+    return np.random.default_rng(seed).integers(0, 256, size=shape, dtype=np.uint8)
+
+
+def expected_resize(t: InputTransform, image: np.ndarray) -> np.ndarray:
+    """What the pasted region must hold: cv2.resize to resized_size, area averaging when no
+    axis grows, else linear (see test_a_spot_lands_where_to_model_maps_it for why)."""
+    (w, h), (rw, rh) = t.image_size, t.resized_size
+    interp = cv2.INTER_AREA if (rw <= w and rh <= h) else cv2.INTER_LINEAR
+    return cv2.resize(image, (rw, rh), interpolation=interp).reshape((rh, rw) + image.shape[2:])
+
+
+def blob(image_size, cx: float, cy: float, sigma: float, sigma_y: float | None = None) -> np.ndarray:
+    """A Gaussian spot centred at the continuous point (cx, cy), sampled at pixel centres."""
+    w, h = image_size
+    sigma_y = sigma if sigma_y is None else sigma_y
+    x = np.arange(w) + 0.5
+    y = np.arange(h)[:, None] + 0.5
+    v = 255.0 * np.exp(-((x - cx) ** 2) / (2.0 * sigma**2) - (y - cy) ** 2 / (2.0 * sigma_y**2))
+    return np.round(v).astype(np.uint8)
+
+
+def centroid(img: np.ndarray) -> tuple[float, float]:
+    """Intensity centroid in continuous coordinates (pixel i covers [i, i + 1))."""
+    m = img.astype(np.float64)
+    if m.ndim == 3:
+        m = m.sum(axis=2)
+    total = m.sum()
+    x = (m.sum(axis=0) * (np.arange(m.shape[1]) + 0.5)).sum() / total
+    y = (m.sum(axis=1) * (np.arange(m.shape[0]) + 0.5)).sum() / total
+    return x, y
+
+
+class TestApply:
+    @pytest.mark.parametrize("image_size, input_size, mode", APPLY_CASES + [((64, 64), 32, "letterbox")])
+    @pytest.mark.parametrize("channels", [None, 1, 3])
+    def test_shape_and_dtype(self, image_size, input_size, mode, channels):
+        t = InputTransform(image_size, input_size, mode)
+        out = t.apply(random_image(image_size, channels))
+        extra = () if channels is None else (channels,)
+        assert out.shape == (input_size, input_size) + extra
+        assert out.dtype == np.uint8
+
+    @pytest.mark.parametrize("image_size, input_size, mode", APPLY_CASES)
+    def test_pasted_region_is_the_cv2_resize(self, image_size, input_size, mode):
+        t = InputTransform(image_size, input_size, mode)
+        image = random_image(image_size)
+        out = t.apply(image)
+        (rw, rh), (ox, oy) = t.resized_size, (int(v) for v in t.offset)
+        np.testing.assert_array_equal(out[oy : oy + rh, ox : ox + rw], expected_resize(t, image))
+
+    @pytest.mark.parametrize("image_size, input_size, mode", APPLY_CASES)
+    @pytest.mark.parametrize("fill", [None, 0, 255])
+    def test_padding_is_fill(self, image_size, input_size, mode, fill):
+        t = InputTransform(image_size, input_size, mode)
+        out = t.apply(random_image(image_size)) if fill is None else t.apply(random_image(image_size), fill=fill)
+        (rw, rh), (ox, oy) = t.resized_size, (int(v) for v in t.offset)
+        pad = np.ones(out.shape[:2], dtype=bool)
+        pad[oy : oy + rh, ox : ox + rw] = False
+        assert pad.sum() == input_size**2 - rw * rh
+        assert (out[pad] == (128 if fill is None else fill)).all()
+
+    def test_area_average_by_hand(self):
+        # 4 x 2 -> 2: s = 0.5, resized 2 x 1, pasted at (0, 0) ((2 - 1) // 2 = 0), one row of fill below
+        image = np.array([[0, 4, 8, 12], [16, 20, 24, 28]], dtype=np.uint8)
+        out = InputTransform((4, 2), 2).apply(image, fill=7)
+        np.testing.assert_array_equal(out, [[10, 18], [7, 7]])
+
+    @pytest.mark.parametrize("image_size, input_size, mode", APPLY_CASES)
+    def test_the_whole_image_lands_on_to_model_of_its_rectangle(self, image_size, input_size, mode):
+        # a white image on a black background: the lit pixels are exactly to_model's rectangle
+        t = InputTransform(image_size, input_size, mode)
+        w, h = image_size
+        out = t.apply(np.full((h, w), 255, dtype=np.uint8), fill=0)
+        ys, xs = np.nonzero(out)
+        whole = t.to_model(Grasp(w / 2, h / 2, w, h, 0))
+        (x0, y0), (x1, y1) = whole.corners().min(axis=0), whole.corners().max(axis=0)
+        assert (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) == pytest.approx((x0, y0, x1, y1), abs=1e-9)
+        assert (out[ys, xs] == 255).all()
+
+    @pytest.mark.parametrize("image_size, input_size, mode", APPLY_CASES)
+    @pytest.mark.parametrize("where", [(0.27, 0.61), (0.5, 0.5), (0.71, 0.33)])
+    def test_a_spot_lands_where_to_model_maps_it(self, image_size, input_size, mode, where):
+        t = InputTransform(image_size, input_size, mode)
+        w, h = image_size
+        sx, sy = (max(2.5, 2.5 / k) for k in t.scale)  # at least 2.5 px wide in both images
+        cx, cy = where[0] * w + 0.37, where[1] * h - 0.21  # off the pixel grid
+        assert 4 * sx < min(cx, w - cx) and 4 * sy < min(cy, h - cy)  # well inside the image
+        image = blob(image_size, cx, cy, sx, sy)
+        assert centroid(image) == pytest.approx((cx, cy), abs=0.05)
+        out = t.apply(image, fill=0)
+        g = t.to_model(Grasp(cx, cy, 1, 1, 0))
+        # measured error is below 0.02 px; 0.1 catches a half-pixel slip (0.5 (1 - s)) or the
+        # INTER_AREA shift of a mixed stretch
+        assert centroid(out) == pytest.approx((g.x, g.y), abs=0.1)
+        back = t.to_image(g)
+        assert (back.x, back.y) == pytest.approx((cx, cy), abs=1e-9)
+
+    def test_a_spot_in_colour_moves_with_all_channels(self):
+        t = InputTransform((641, 479), 224)
+        spot = blob((641, 479), 400.3, 120.8, 8.0)
+        image = np.stack([spot, spot // 2, spot // 4], axis=-1)
+        out = t.apply(image, fill=0)
+        g = t.to_model(Grasp(400.3, 120.8, 1, 1, 0))
+        for c in range(3):
+            assert centroid(out[..., c]) == pytest.approx((g.x, g.y), abs=0.5)
+
+    def test_wrong_image_size_raises(self):
+        t = InputTransform((640, 480), 224)
+        with pytest.raises(ValueError):
+            t.apply(np.zeros((640, 480, 3), dtype=np.uint8))  # (W, H) swapped

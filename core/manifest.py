@@ -1,0 +1,150 @@
+"""The model bundle's manifest: the one schema that export writes and the service reads.
+
+A bundle is a folder with ``manifest.json`` and the files it lists (ONNX graphs, the
+tokenizer), each with its sha256. ``load_manifest`` refuses a bundle from a newer format,
+a file that is missing, or one whose bytes do not match their hash, naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from .encoding import GRASP_VECTOR_SIZE, GraspEncoding
+from .schedule import NoiseSchedule
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+class BundleError(Exception):
+    """A bundle that cannot be served: missing, altered, or from a newer format."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Preprocess(_Strict):
+    input_size: int = Field(gt=0)
+    resize: str = Field(pattern="^(letterbox|resize)$")
+    pad_value: int = Field(ge=0, le=255)
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+    channel_order: str = "RGB"
+
+
+class Text(_Strict):
+    tokenizer: str = "tokenizer.json"
+    max_tokens: int = Field(gt=2)
+    encoder: str  # which frozen text encoder the graph embeds
+
+
+class Encoding(_Strict):
+    name: str
+    size: int = GRASP_VECTOR_SIZE
+    log_size_mean: float
+    log_size_std: float
+    min_size: float
+
+    def build(self) -> GraspEncoding:
+        return GraspEncoding(log_size_mean=self.log_size_mean, log_size_std=self.log_size_std, min_size=self.min_size, name=self.name)
+
+
+class Schedule(_Strict):
+    type: str
+    T: float
+    eps: float
+    beta_min: float
+    beta_max: float
+    sigma_data: float
+
+    def build(self) -> NoiseSchedule:
+        return NoiseSchedule.from_dict(self.model_dump())
+
+
+class Graph(_Strict):
+    file: str
+    inputs: list[str]
+    outputs: list[str]
+
+
+class Manifest(_Strict):
+    format_version: int
+    name: str
+    version: str
+    preprocess: Preprocess
+    text: Text
+    encoding: Encoding
+    schedule: Schedule
+    time_points: dict[int, list[float]]  # step count -> network-call times, T first
+    opset: int
+    graphs: dict[str, Graph]  # "encoder", "consistency", "score"
+    condition_size: int
+    files: dict[str, str]  # file name -> sha256
+    training: dict[str, Any] = {}
+    evaluation: dict[str, Any] = {}
+    parity: dict[str, Any] = {}
+
+    @field_validator("time_points")
+    @classmethod
+    def _first_is_T(cls, v: dict[int, list[float]]) -> dict[int, list[float]]:
+        for steps, points in v.items():
+            if len(points) != steps:
+                raise ValueError(f"time_points[{steps}] has {len(points)} points")
+        return v
+
+    def public(self) -> dict[str, Any]:
+        """What a client may see (GET /v1/model): everything but the file hashes."""
+        return self.model_dump(exclude={"files"})
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(folder: Path, manifest: Manifest) -> Path:
+    path = Path(folder) / MANIFEST
+    path.write_text(json.dumps(manifest.model_dump(mode="json"), indent=2) + "\n")
+    return path
+
+
+def load_manifest(folder: str | Path, verify: bool = True) -> Manifest:
+    """The bundle's manifest, checked: format version, then every file against its hash."""
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise BundleError(f"no {MANIFEST} in {folder}: is this a model bundle? (build one with `make bundle`)")
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{path} is not valid JSON: {exc}") from exc
+    version = raw.get("format_version") if isinstance(raw, dict) else None
+    if not isinstance(version, int):
+        raise BundleError(f"{path} has no integer format_version")
+    if version > FORMAT_VERSION:
+        raise BundleError(
+            f"{path} is bundle format {version}, newer than this software reads ({FORMAT_VERSION}); "
+            "upgrade llgd or export the bundle with this version"
+        )
+    try:
+        manifest = Manifest.model_validate(raw)
+    except ValueError as exc:
+        raise BundleError(f"{path} does not match the manifest schema: {exc}") from exc
+    if verify:
+        for name, digest in manifest.files.items():
+            file = folder / name
+            if not file.is_file():
+                raise BundleError(f"bundle file {name} is missing from {folder}")
+            actual = sha256_of(file)
+            if actual != digest:
+                raise BundleError(f"bundle file {name} does not match its sha256 in {MANIFEST} (altered or truncated): expected {digest[:12]}..., got {actual[:12]}...")
+    return manifest

@@ -1,0 +1,79 @@
+"""Export a trained LLGD model as a model bundle, and prove it equal to the original.
+
+    python -m export --checkpoint models/default/model.pt --out bundles/default [--quantize int8]
+
+The parity report (ONNX Runtime against torch, on random inputs and on real samples, and
+the success decisions of 200 evaluation samples at 1 and 3 steps with the same noise) is
+printed and stored in the manifest; the export fails if any check fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from core.manifest import load_manifest, sha256_of, write_manifest
+
+from .bundle import build_manifest, export_graphs, fresh_folder, write_tokenizer
+from .parity import TOLERANCE, check_parity, quantize_bundle
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", required=True, help="a model.pt written by model.train")
+    parser.add_argument("--out", required=True, type=Path, help="the bundle folder to write (replaced)")
+    parser.add_argument("--evaluation", type=Path, help="evaluation JSON to record in the manifest")
+    parser.add_argument("--parity-samples", type=int, default=200)
+    parser.add_argument("--quantize", choices=["int8"], help="also write an int8 bundle next to it")
+    parser.add_argument("--version", default="0.1.0", help="the model's version in the manifest")
+    args = parser.parse_args(argv)
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+
+    import torch
+
+    from model.text import MAX_TOKENS, TextEncoder
+    from model.train import load_weights
+
+    start = time.perf_counter()
+    torch.set_grad_enabled(False)
+    model, time_points, record = load_weights(args.checkpoint)
+    if model.objective != "consistency":
+        parser.error(f"{args.checkpoint} is a {model.objective} model; only consistency models are served")
+    text = TextEncoder()
+    out = fresh_folder(args.out)
+    log(f"exporting {args.checkpoint} to {out}")
+    export_graphs(model, text, out)
+    write_tokenizer(out, MAX_TOKENS)
+    training = {k: record.get(k) for k in ("steps", "train_minutes", "hardware")} | {
+        "data": "synthetic-v1 (model/data/synthetic)", "checkpoint_sha256": sha256_of(Path(args.checkpoint)),
+    }
+    evaluation = json.loads(args.evaluation.read_text()).get("summary", {}) if args.evaluation else {}
+    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, {}, args.version))
+
+    log(f"checking parity on random inputs and {args.parity_samples} evaluation samples")
+    parity = check_parity(model, text, out, args.parity_samples, log)
+    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, parity, args.version))
+    load_manifest(out)  # the written bundle verifies
+    sizes = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
+    log("files: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sizes.items()))
+    log(f"export took {time.perf_counter() - start:.1f} s")
+    if not parity["passed"]:
+        log(f"PARITY FAILED (tolerance {TOLERANCE}): {json.dumps(parity)}")
+        return 1
+
+    if args.quantize:
+        q_out = args.out.with_name(args.out.name + "-int8")
+        report = quantize_bundle(model, out, q_out, args.parity_samples, log)
+        if not report["kept"]:
+            shutil.rmtree(q_out, ignore_errors=True)
+        log(json.dumps(report, indent=2))
+    print(json.dumps({"bundle": str(out), "parity": parity, "sizes": sizes}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""Parity of a bundle with the torch model it came from, and the int8 variant's trade-off."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from core.grasp import is_success
+from core.manifest import load_manifest, sha256_of, write_manifest
+from model.data.synthetic import SyntheticDataset
+from model.networks import LLGD
+from model.predict import Predictor
+from model.text import TextEncoder, TextFeatures
+from service.runtime import Bundle
+
+TOLERANCE = 1e-4
+PARITY_STEPS = (1, 3)
+
+
+def _max_diff(a, b) -> float:
+    return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+
+def evaluation_samples(count: int) -> list:
+    """Present-target samples, half from each fixed test split."""
+    half = count // 2
+    out = []
+    for split, n in (("test_seen", half), ("test_unseen", count - half)):
+        out += [s for s in SyntheticDataset(split, n + n // 5 + 5) if s.present][:n]
+    return out
+
+
+def decisions(bundle: Bundle, samples, condition: np.ndarray, steps: int, seed: int = 0) -> tuple[list[bool], np.ndarray]:
+    vectors = bundle.sample(condition, "consistency", steps, np.random.default_rng(seed))
+    flags = [is_success(bundle.to_image(v[None], (s.image.shape[1], s.image.shape[0]))[0], s.grasps) for v, s in zip(vectors, samples)]
+    return flags, vectors
+
+
+def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: Callable[[str], None]) -> dict:
+    """ONNX Runtime vs torch: random inputs, real samples, success decisions."""
+    bundle = Bundle(folder)
+    rng = np.random.default_rng(0)
+    size, d = model.cfg.input_size, model.encoder.condition_size
+    report: dict = {"tolerance": TOLERANCE}
+
+    # Random inputs, at batch sizes 1, 3 and 64.
+    diffs = {"condition": 0.0, "presence": 0.0, "x0": 0.0, "score": 0.0}
+    for b in (1, 3, 64):
+        image = rng.standard_normal((b, 3, size, size)).astype(np.float32)
+        ids = np.concatenate([np.full((b, 1), 101), rng.integers(1000, 29000, (b, 10)), np.full((b, 1), 102)], 1)
+        mask = np.ones_like(ids)
+        mask[0, 6:] = 0  # one padded row
+        with torch.no_grad():
+            feats = text(torch.from_numpy(ids), torch.from_numpy(mask))
+            y, p, _ = model.encoder(torch.from_numpy(image), feats, torch.from_numpy(mask))
+        cond, pres = bundle.encoder.run(None, {"image": image, "input_ids": ids, "attention_mask": mask})
+        diffs["condition"] = max(diffs["condition"], _max_diff(cond, y))
+        diffs["presence"] = max(diffs["presence"], _max_diff(pres, torch.sigmoid(p)))
+        x = rng.standard_normal((b, 6)).astype(np.float32)
+        t = rng.uniform(model.schedule.eps, model.schedule.T, b).astype(np.float32)
+        c = rng.standard_normal((b, d)).astype(np.float32)
+        with torch.no_grad():
+            f = model.consistency(torch.from_numpy(x), torch.from_numpy(t), torch.from_numpy(c)).numpy()
+            s = model.score(torch.from_numpy(x), torch.from_numpy(t), torch.from_numpy(c)).numpy()
+        diffs["x0"] = max(diffs["x0"], _max_diff(bundle.f(x, t, c), f))
+        diffs["score_relative"] = max(diffs.get("score_relative", 0.0), _max_diff(bundle.s(x, t, c), s) / (1 + float(np.abs(s).max())))
+        diffs.pop("score", None)
+    report["random"] = diffs
+
+    # Real samples: the same model inputs on both sides, then each side's whole pipeline
+    # (torch: model.predict; ONNX: service.runtime) with the same noise.
+    samples = evaluation_samples(count)
+    images, prompts = [s.image for s in samples], [s.prompt for s in samples]
+    enc = bundle.encode(images, prompts)
+    ids, mask, _ = bundle.tokens(prompts)
+    with torch.no_grad():
+        m = torch.from_numpy(mask)
+        y, p, _ = model.encoder(torch.from_numpy(bundle.model_images(images)), text(torch.from_numpy(ids), m), m)
+    real = {"condition": _max_diff(enc.condition, y), "presence": _max_diff(enc.presence, torch.sigmoid(p))}
+    predictor = Predictor(model, TextFeatures(text))
+    y_torch, p_torch = predictor.condition(samples)
+    real["condition_vs_training_pipeline"] = _max_diff(enc.condition, y_torch)
+    agree = {}
+    for steps in PARITY_STEPS:
+        predictor.time_points[steps] = bundle.time_points(steps)
+        torch_vec = predictor.sample_vectors(y_torch, "consistency", steps, 0)
+        flags_ort, ort_vec = decisions(bundle, samples, enc.condition, steps)
+        flags_torch = [is_success(g, s.grasps) for g, s in zip(predictor.predict(samples, "consistency", steps, 0, (y_torch, p_torch)), samples)]
+        real[f"x0_{steps}_steps"] = _max_diff(ort_vec, torch_vec)  # through each side's own condition
+        agree[str(steps)] = {"same": int(sum(a == b for a, b in zip(flags_ort, flags_torch))), "n": len(samples),
+                             "success_onnx": float(np.mean(flags_ort)), "success_torch": float(np.mean(flags_torch))}
+    report["real"] = real
+    report["decisions"] = agree
+    checks = [diffs["condition"], diffs["presence"], diffs["x0"], real["condition"], real["presence"]] + [real[f"x0_{s}_steps"] for s in PARITY_STEPS]
+    report["passed"] = bool(max(checks) <= TOLERANCE and diffs["score_relative"] <= TOLERANCE
+                            and all(a["same"] == a["n"] for a in agree.values()))
+    log(f"parity: random {diffs}; real {real}; decisions {agree}; passed {report['passed']}")
+    return report
+
+
+def encoder_latency_ms(bundle: Bundle, samples, repeats: int = 30) -> float:
+    """Median time of encoder.onnx at batch 1 (image and prompt)."""
+    times = []
+    for s in (samples * repeats)[:repeats]:
+        start = time.perf_counter()
+        bundle.encode([s.image], [s.prompt])
+        times.append(1000 * (time.perf_counter() - start))
+    return float(np.median(times))
+
+
+def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
+    """An int8 copy of the bundle (ONNX Runtime dynamic quantization of encoder.onnx), with
+    its latency and success next to float32's; ``kept`` when success drops <= 1 point."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(folder, out)
+    quantize_dynamic(str(folder / "encoder.onnx"), str(out / "encoder.onnx"), weight_type=QuantType.QInt8)
+    manifest = load_manifest(folder)
+    files = dict(manifest.files) | {"encoder.onnx": sha256_of(out / "encoder.onnx")}
+    write_manifest(out, manifest.model_copy(update={"files": files, "version": manifest.version + "-int8"}))
+    samples = evaluation_samples(count)
+    report: dict = {}
+    for name, path in (("float32", folder), ("int8", out)):
+        bundle = Bundle(path, threads=2)
+        enc = bundle.encode([s.image for s in samples], [s.prompt for s in samples])
+        report[name] = {"encoder_ms_batch1": encoder_latency_ms(bundle, samples)}
+        for steps in PARITY_STEPS:
+            flags, _ = decisions(bundle, samples, enc.condition, steps)
+            report[name][f"success_{steps}"] = float(np.mean(flags))
+    drop = max(report["float32"][f"success_{s}"] - report["int8"][f"success_{s}"] for s in PARITY_STEPS)
+    report["max_success_drop"] = drop
+    report["kept"] = drop <= 0.01
+    log(f"int8: {report}")
+    return report

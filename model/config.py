@@ -1,0 +1,107 @@
+"""The training configuration: every default in one place, overridable from a JSON file
+(``--config run.json``) and from the command line (``--set lr=3e-4 --set model.dim=64``)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from .networks import ModelConfig
+
+
+@dataclass
+class TrainConfig:
+    run_dir: str = "runs/default"
+    objective: str = "consistency"  # or "regression" (the direct-regression baseline)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    # the noise schedule and the paper's discretisation (core/schedule.py)
+    T: float = 1000.0
+    eps: float = 1.0
+    N: int = 2000
+    beta_min: float = 1e-4
+    beta_max: float = 0.02
+    sigma_data: float = 0.5
+    # data: a packed synthetic training set, and a validation set of other seeds
+    train_samples: int = 160_000
+    train_seed: int = 0
+    val_samples: int = 300
+    val_seed: int = 7_000_001
+    cache_dir: str = "cache"
+    data_workers: int = 2
+    # optimisation
+    batch_size: int = 64
+    lr: float = 1e-3
+    min_lr: float = 2e-5
+    weight_decay: float = 0.01
+    warmup_steps: int = 300
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999  # the weights that are evaluated and exported
+    target_ema_decay: float = 0.95  # θ⁻, the consistency target (Song et al.'s μ for distillation)
+    bf16: bool = True  # bfloat16 autocast for the condition encoder (AMX on these CPUs)
+    # budget: training stops at whichever comes first; the LR follows the cosine of progress
+    max_minutes: float = 70.0
+    max_steps: int = 0  # 0: no step limit
+    # losses: L_score + L_consistency + L_detection (the paper's), plus the auxiliary heads
+    grounding_weight: float = 1.0
+    grounding_sigma: float = 0.09  # the grounding target's Gaussian, in [-1, 1] units
+    presence_weight: float = 0.5
+    detection_weighting: bool = True  # λ(t) = σ_data² / c_out(t)² in L_detection (else 1)
+    # bookkeeping
+    seed: int = 0
+    threads: int = 0  # 0: torch's default
+    log_every: int = 50
+    eval_every_minutes: float = 10.0
+    checkpoint_every_minutes: float = 5.0
+    tune_steps: tuple[int, ...] = (3, 10)  # step counts whose time points are tuned on validation
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        d = dict(d)
+        model = ModelConfig(**d.pop("model", {}))
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        if "tune_steps" in d:
+            d["tune_steps"] = tuple(d["tune_steps"])
+        return cls(model=model, **d)
+
+
+def _coerce(value: str, current: Any) -> Any:
+    if isinstance(current, bool):
+        if value.lower() in ("1", "true", "yes"):
+            return True
+        if value.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"expected a boolean, got {value!r}")
+    if isinstance(current, tuple):
+        return tuple(int(v) for v in value.split(",") if v)
+    return type(current)(value) if current is not None else value
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """``key=value`` pairs; ``model.key=value`` reaches the network's config."""
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"--set needs key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        target: Any = cfg
+        *path, name = key.strip().split(".")
+        for p in path:
+            target = getattr(target, p, None)
+            if not is_dataclass(target):
+                raise ValueError(f"unknown config key {key!r}")
+        if name not in {f.name for f in fields(target)}:
+            raise ValueError(f"unknown config key {key!r}")
+        setattr(target, name, _coerce(value, getattr(target, name)))
+    return cfg
+
+
+def load_config(path: str | None, overrides: list[str]) -> TrainConfig:
+    cfg = TrainConfig.from_dict(json.loads(Path(path).read_text())) if path else TrainConfig()
+    return apply_overrides(cfg, overrides)

@@ -1,0 +1,94 @@
+"""The training objective: the paper's L_score, L_consistency and L_detection, plus the two
+auxiliary heads' losses (grounding, presence), on one batch.
+
+λ(t) choices (the paper leaves them open): L_score uses λ(t) = 1 - α_t, which turns it into
+the usual noise-prediction loss ‖ε̂ - z‖²; L_consistency uses λ = 1; L_detection uses
+λ(t) = σ_data² / c_out(t)² (Karras et al.'s weighting: F_θ's error counts the same at
+every t), or 1 with ``detection_weighting=False``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from core.schedule import NoiseSchedule
+
+from .networks import LLGD
+
+
+@dataclass
+class Batch:
+    image: torch.Tensor  # (B, 3, S, S) normalised
+    text: torch.Tensor  # (B, L, 384) MiniLM token features
+    text_mask: torch.Tensor  # (B, L) 0/1
+    present: torch.Tensor  # (B,) bool: the prompt's target is in the image
+    x0: torch.Tensor  # (B, G) one ground-truth grasp vector per sample (drawn per step)
+    anchor: torch.Tensor  # (B, 2) the target's grasp centres' mean, in [-1, 1]
+
+
+def grounding_target(anchor: torch.Tensor, centres: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, N) distribution over image tokens: a Gaussian of ``sigma`` ([-1, 1] units) on the
+    target's anchor, normalised over the token grid."""
+    d2 = ((centres.unsqueeze(0) - anchor.unsqueeze(1)) ** 2).sum(-1)  # (B, N)
+    return (-d2 / (2 * sigma**2)).softmax(-1)
+
+
+def objective_losses(
+    model: LLGD,
+    target_model: LLGD | None,
+    batch: Batch,
+    boundaries: torch.Tensor,
+    grounding_sigma: float,
+    detection_weighting: bool = True,
+) -> dict[str, torch.Tensor]:
+    """All losses of one batch, unweighted; targets of absent prompts only train presence."""
+    schedule: NoiseSchedule = model.schedule
+    y, presence_logit, ground_logits = model.encoder(batch.image, batch.text, batch.text_mask)
+    y, presence_logit, ground_logits = y.float(), presence_logit.float(), ground_logits.float()
+    losses = {"presence": F.binary_cross_entropy_with_logits(presence_logit, batch.present.float())}
+
+    keep = batch.present
+    if not keep.any():
+        zero = y.sum() * 0.0
+        return losses | {"grounding": zero, "score": zero, "consistency": zero, "detection": zero}
+    y, x0 = y[keep], batch.x0[keep]
+    if model.cfg.grounding:
+        target = grounding_target(batch.anchor[keep], model.encoder.centres, grounding_sigma)
+        losses["grounding"] = -(target * ground_logits[keep].log_softmax(-1)).sum(-1).mean()
+    else:  # the ablation: the attention readout stays, unsupervised
+        losses["grounding"] = ground_logits.sum() * 0.0
+
+    if model.objective == "regression":
+        losses["detection"] = (model.regression(y) - x0).pow(2).sum(-1).mean()
+        return losses
+
+    b = x0.shape[0]
+    # L_score: t ~ U[eps, T], x_t ~ p(x_t | x_0); with λ = 1 - α_t it is ‖ε̂ - z‖².
+    t = schedule.eps + torch.rand(b) * (schedule.T - schedule.eps)
+    z = torch.randn_like(x0)
+    eps_hat = model.score.net(schedule.add_noise(x0, z, t[:, None]), t, y)
+    losses["score"] = (eps_hat - z).pow(2).sum(-1).mean()
+
+    # L_consistency: i ~ U{1..N-1}; x̂_{t_i} is one Euler step of the PF-ODE with the
+    # teacher s_φ from x_{t_{i+1}}; the target f_θ⁻ is an EMA of θ, without gradient.
+    i = torch.randint(0, len(boundaries) - 1, (b,))
+    t_lo, t_hi = boundaries[i], boundaries[i + 1]
+    z = torch.randn_like(x0)
+    x_hi = schedule.add_noise(x0, z, t_hi[:, None])
+    f_hi = model.consistency(x_hi, t_hi, y)
+    with torch.no_grad():
+        s = model.score(x_hi, t_hi, y.detach())
+        x_lo = schedule.euler_step(x_hi, s, t_hi[:, None], t_lo[:, None])
+        f_lo = (target_model or model).consistency(x_lo, t_lo, y.detach())
+    losses["consistency"] = (f_hi - f_lo).pow(2).sum(-1).mean()
+
+    # L_detection: λ(t_i)‖f_θ(x_{t_i}, t_i, y) - x_0‖², on the same noisy sample (i + 1 ~ U{2..N}),
+    # with λ(t) = σ_data² / c_out(t)²: 1 where x_t is mostly noise, large near ε. With λ = 1
+    # the error near ε is scaled by c_out² ≈ 0 and F_θ never learns to denoise there, so
+    # that every re-noising step of Algorithm 1 only adds noise.
+    weight = (schedule.sigma_data / schedule.c_out(t_hi)).pow(2) if detection_weighting else torch.ones_like(t_hi)
+    losses["detection"] = (weight * (f_hi - x0).pow(2).sum(-1)).mean()
+    return losses

@@ -1,0 +1,336 @@
+"""LLGD's networks (the paper's "Network Details"), small enough to train on 2 CPU cores.
+
+    image (B,3,S,S) ─ ImageEncoder ─ fine map (B,C4,S/4,S/4), tokens (B,N,d) + 2-D positions
+    prompt ─ frozen MiniLM (model/text.py) ─ token features (B,L,384)
+        └─ Fusion (ALBEF-style: text self-attention, text→image cross-attention, FFN) ─ (B,L,d)
+            └─ Grounding: pooled text queries the image tokens ─ attention A (B,N)
+                 y = [pooled text, A-weighted image feature, A's centre (2), local features
+                      sampled from the fine map around that centre]      condition (B,D)
+    ScoreNet s_φ(x_t, t, y) and ConsistencyNet F_θ(x_t, t, y): MLPs over the three inputs
+    f_θ = c_skip(t)·x_t + c_out(t)·F_θ                               (core/schedule.py)
+
+Additions to the paper, each switchable in ``ModelConfig`` for the ablations:
+``positional`` (2-D sinusoidal positions on the image tokens), ``grounding`` (the attention
+is supervised with the target's location, see model/losses.py), ``coords`` (A's centre is
+part of y, and the consistency network and the regression baseline predict the grasp
+centre as an offset from it), ``local`` (features sampled at A's centre are part of y).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from core.encoding import GRASP_VECTOR_SIZE
+from core.schedule import NoiseSchedule
+
+TEXT_DIM = 384  # all-MiniLM-L6-v2's hidden size
+
+
+@dataclass
+class ModelConfig:
+    input_size: int = 128
+    encoder: str = "cnn"  # "cnn" or "vit"
+    width: int = 32  # channels of the CNN's first stage (doubled at each stride)
+    dim: int = 128  # token and fusion width d
+    heads: int = 4
+    fusion_layers: int = 2
+    vit_depth: int = 4
+    vit_patch: int = 8
+    condition_dim: int = 256  # D, without the 2 coordinates appended when ``coords``
+    hidden: int = 256  # MLP width of the score and consistency networks
+    local_grid: int = 5  # local features: a local_grid x local_grid window ...
+    local_spacing: float = 4.0  # ... of samples this many input pixels apart
+    positional: bool = True
+    grounding: bool = True
+    coords: bool = True
+    local: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# --- the image encoder ------------------------------------------------------------------
+
+
+class ResBlock(nn.Module):
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c, c, 3, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c)
+        self.conv2 = nn.Conv2d(c, c, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(x + self.bn2(self.conv2(h)))
+
+
+def _down(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+
+
+class CNNEncoder(nn.Module):
+    """A small ResNet: stride 4 fine map (width 2c) and stride 8 token map (width 4c -> d)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        c = cfg.width
+        self.to_fine = nn.Sequential(_down(3, c), _down(c, 2 * c), ResBlock(2 * c))  # S/4
+        self.to_coarse = nn.Sequential(_down(2 * c, 4 * c), ResBlock(4 * c), ResBlock(4 * c))  # S/8
+        self.proj = nn.Conv2d(4 * c, cfg.dim, 1)
+        self.fine_channels = 2 * c
+        self.stride = 8
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        fine = self.to_fine(image)  # (B, 2c, S/4, S/4)
+        coarse = self.proj(self.to_coarse(fine))  # (B, d, S/8, S/8)
+        return fine, coarse
+
+
+class Attention(nn.Module):
+    """Multi-head attention written plainly, so that it exports to ONNX as it is."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        b, n, d = x.shape
+        h = self.heads
+        q = self.q(x).reshape(b, n, h, d // h).transpose(1, 2)  # (B, h, N, d/h)
+        k, v = self.kv(context).reshape(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)  # (B, h, M, d/h) each
+        logits = q @ k.transpose(-1, -2) / math.sqrt(d // h)  # (B, h, N, M)
+        if key_mask is not None:  # (B, M) with 1 for real tokens
+            logits = logits.masked_fill(key_mask[:, None, None, :] == 0, -1e4)
+        return self.out((logits.softmax(-1) @ v).transpose(1, 2).reshape(b, n, d))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block; with ``cross`` it is an ALBEF fusion layer."""
+
+    def __init__(self, dim: int, heads: int, cross: bool) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.self_attn = Attention(dim, heads)
+        self.cross = cross
+        if cross:
+            self.norm2 = nn.LayerNorm(dim)
+            self.norm_ctx = nn.LayerNorm(dim)
+            self.cross_attn = Attention(dim, heads)
+        self.norm3 = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+
+    def forward(self, x, mask=None, context=None):
+        h = self.norm1(x)
+        x = x + self.self_attn(h, h, mask)
+        if self.cross:
+            x = x + self.cross_attn(self.norm2(x), self.norm_ctx(context))
+        return x + self.ffn(self.norm3(x))
+
+
+class ViTEncoder(nn.Module):
+    """The paper's choice: a ViT over patches; its fine map is the patch grid itself."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.patch = nn.Conv2d(3, cfg.dim, cfg.vit_patch, stride=cfg.vit_patch)
+        n = (cfg.input_size // cfg.vit_patch) ** 2
+        self.pos = nn.Parameter(torch.zeros(1, n, cfg.dim))
+        self.blocks = nn.ModuleList(Block(cfg.dim, cfg.heads, cross=False) for _ in range(cfg.vit_depth))
+        self.norm = nn.LayerNorm(cfg.dim)
+        self.fine_channels = cfg.dim
+        self.stride = cfg.vit_patch
+
+    def forward(self, image):
+        grid = self.patch(image)  # (B, d, S/p, S/p)
+        b, d, gh, gw = grid.shape
+        x = grid.flatten(2).transpose(1, 2) + self.pos
+        for blk in self.blocks:
+            x = blk(x)
+        coarse = self.norm(x).transpose(1, 2).reshape(b, d, gh, gw)
+        return coarse, coarse
+
+
+def sinusoidal_2d(h: int, w: int, dim: int) -> torch.Tensor:
+    """(h*w, dim) fixed 2-D sin/cos positions: half the channels for x, half for y."""
+    quarter = dim // 4
+    freqs = torch.exp(-math.log(100.0) * torch.arange(quarter) / quarter)  # ~1 .. 1/100 rad per cell
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    px, py = xs.reshape(-1, 1) * freqs, ys.reshape(-1, 1) * freqs
+    pe = torch.cat([px.sin(), px.cos(), py.sin(), py.cos()], dim=1)
+    return F.pad(pe, (0, dim - pe.shape[1]))
+
+
+# --- the condition: encoder + fusion + grounding ------------------------------------------
+
+
+class ConditionEncoder(nn.Module):
+    """(image, text token features) -> condition y (B, D), presence logit (B,), grounding
+    logits (B, N) over the token grid."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.image = CNNEncoder(cfg) if cfg.encoder == "cnn" else ViTEncoder(cfg)
+        grid = cfg.input_size // self.image.stride
+        self.grid = grid
+        self.register_buffer("pos", sinusoidal_2d(grid, grid, cfg.dim), persistent=False)
+        # Token centres in [-1, 1] (x, y): where the grounding readout puts A's mass.
+        centres = (torch.arange(grid, dtype=torch.float32) + 0.5) / grid * 2 - 1
+        cy, cx = torch.meshgrid(centres, centres, indexing="ij")
+        self.register_buffer("centres", torch.stack([cx.reshape(-1), cy.reshape(-1)], 1), persistent=False)
+        self.text_proj = nn.Sequential(nn.Linear(TEXT_DIM, cfg.dim), nn.LayerNorm(cfg.dim))
+        self.fusion = nn.ModuleList(Block(cfg.dim, cfg.heads, cross=True) for _ in range(cfg.fusion_layers))
+        self.text_norm = nn.LayerNorm(cfg.dim)
+        self.ground_q = nn.Linear(cfg.dim, cfg.dim)
+        self.ground_k = nn.Linear(cfg.dim, cfg.dim)
+        parts = 2 * cfg.dim
+        if cfg.local:
+            offsets = (torch.arange(cfg.local_grid, dtype=torch.float32) - (cfg.local_grid - 1) / 2) * cfg.local_spacing
+            oy, ox = torch.meshgrid(offsets, offsets, indexing="ij")
+            # Window offsets in grid_sample's [-1, 1] units of the input.
+            self.register_buffer("window", torch.stack([ox, oy], -1).reshape(1, -1, 1, 2) * 2 / cfg.input_size, persistent=False)
+            self.local_proj = nn.Linear(self.image.fine_channels * cfg.local_grid**2, cfg.dim)
+            parts += cfg.dim
+        self.mix = nn.Sequential(nn.Linear(parts + 2 * cfg.coords, cfg.condition_dim), nn.GELU(), nn.Linear(cfg.condition_dim, cfg.condition_dim))
+        self.presence = nn.Sequential(nn.Linear(cfg.condition_dim + 1, 128), nn.GELU(), nn.Linear(128, 1))
+
+    @property
+    def condition_size(self) -> int:
+        return self.cfg.condition_dim + 2 * self.cfg.coords
+
+    def forward(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor):
+        """image (B,3,S,S) normalised; text (B,L,384) MiniLM features; text_mask (B,L) 0/1."""
+        cfg = self.cfg
+        fine, coarse = self.image(image)
+        tokens = coarse.flatten(2).transpose(1, 2)  # (B, N, d)
+        if cfg.positional:
+            tokens = tokens + self.pos
+        t = self.text_proj(text)  # (B, L, d)
+        for layer in self.fusion:
+            t = layer(t, text_mask, tokens)
+        t = self.text_norm(t)
+        m = text_mask.unsqueeze(-1).to(t.dtype)
+        pooled = (t * m).sum(1) / m.sum(1).clamp(min=1.0)  # (B, d) masked mean of fused text
+
+        # Grounding: the pooled text asks "where?"; A is a distribution over image tokens.
+        logits = (self.ground_k(tokens) @ self.ground_q(pooled).unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.dim)  # (B, N)
+        attn = logits.softmax(-1)
+        glimpse = (attn.unsqueeze(-1) * tokens).sum(1)  # (B, d)
+        centre = attn @ self.centres  # (B, 2) in [-1, 1], x then y
+        parts = [pooled, glimpse]
+        if cfg.local:
+            where = centre.reshape(-1, 1, 1, 2) + self.window  # (B, K, 1, 2)
+            local = F.grid_sample(fine, where, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C4, K, 1)
+            parts.append(self.local_proj(local.flatten(1)))
+        if cfg.coords:
+            parts.append(centre)
+        y = self.mix(torch.cat(parts, -1))
+        presence = self.presence(torch.cat([y, logits.max(-1, keepdim=True).values], -1)).squeeze(-1)
+        if cfg.coords:
+            y = torch.cat([y, centre], -1)  # the last 2 entries of y are A's centre
+        return y, presence, logits
+
+
+# --- the score and consistency networks --------------------------------------------------
+
+
+def time_embedding(t: torch.Tensor, dim: int, T: float) -> torch.Tensor:
+    """(B, dim) sinusoidal embedding of t in [0, T] (rescaled to [0, 1000])."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    arg = (t.float() * (1000.0 / T)).unsqueeze(-1) * freqs
+    return torch.cat([arg.sin(), arg.cos()], -1)
+
+
+class GraspMLP(nn.Module):
+    """The paper's score/consistency architecture: one MLP each for x_t, t and y, their
+    features concatenated, and a final MLP to a G-vector."""
+
+    def __init__(self, cfg: ModelConfig, condition_size: int, T: float) -> None:
+        super().__init__()
+        h = cfg.hidden
+        self.T = T
+        self.x_net = nn.Sequential(nn.Linear(GRASP_VECTOR_SIZE, h // 2), nn.SiLU(), nn.Linear(h // 2, h // 2))
+        self.t_net = nn.Sequential(nn.Linear(64, h // 2), nn.SiLU(), nn.Linear(h // 2, h // 2))
+        self.y_net = nn.Sequential(nn.Linear(condition_size, h), nn.SiLU(), nn.Linear(h, h))
+        self.head = nn.Sequential(
+            nn.Linear(2 * h, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, GRASP_VECTOR_SIZE)
+        )
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        feats = torch.cat([self.x_net(x_t), self.t_net(time_embedding(t, 64, self.T)), self.y_net(y)], -1)
+        return self.head(feats)
+
+
+class ConsistencyNet(nn.Module):
+    """f_θ(x_t, t, y) = c_skip(t)·x_t + c_out(t)·F_θ(x_t, t, y): f_θ(x, ε, y) = x exactly."""
+
+    def __init__(self, cfg: ModelConfig, condition_size: int, schedule: NoiseSchedule) -> None:
+        super().__init__()
+        self.schedule = schedule
+        self.coords = cfg.coords
+        self.F = GraspMLP(cfg, condition_size, schedule.T)
+
+    def forward(self, x_t, t, y):
+        t = t.float().unsqueeze(-1)
+        c_skip = self.schedule.c_skip(t)
+        f = c_skip * x_t + self.schedule.c_out(t) * self.F(x_t, t.squeeze(-1), y)
+        if self.coords:
+            # Away from eps the grasp centre is predicted as an offset from the attention
+            # centre: (1 - c_skip) vanishes at eps, so f(x, eps, y) = x still holds exactly.
+            f = f + (1.0 - c_skip) * F.pad(y[:, -2:], (0, GRASP_VECTOR_SIZE - 2))
+        return f
+
+
+class ScoreNet(nn.Module):
+    """s_φ(x_t, t, y) ≈ ∇ log p(x_t | y), parameterised through the noise it removes:
+    s = -ε̂ / sqrt(1 - α_t), with ε̂ from the MLP (the usual, well-scaled choice)."""
+
+    def __init__(self, cfg: ModelConfig, condition_size: int, schedule: NoiseSchedule) -> None:
+        super().__init__()
+        self.schedule = schedule
+        self.net = GraspMLP(cfg, condition_size, schedule.T)
+
+    def forward(self, x_t, t, y):
+        eps_hat = self.net(x_t, t, y)
+        return -eps_hat / (1.0 - self.schedule.alpha(t.float().unsqueeze(-1))).sqrt()
+
+
+class RegressionHead(nn.Module):
+    """The direct-regression baseline: y -> x_0 with the same condition encoder."""
+
+    def __init__(self, cfg: ModelConfig, condition_size: int) -> None:
+        super().__init__()
+        h = cfg.hidden
+        self.coords = cfg.coords
+        self.net = nn.Sequential(nn.Linear(condition_size, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, GRASP_VECTOR_SIZE))
+
+    def forward(self, y):
+        out = self.net(y)
+        return out + F.pad(y[:, -2:], (0, GRASP_VECTOR_SIZE - 2)) if self.coords else out
+
+
+class LLGD(nn.Module):
+    """Everything trained: the condition encoder, s_φ and f_θ (or the regression head)."""
+
+    def __init__(self, cfg: ModelConfig, schedule: NoiseSchedule, objective: str = "consistency") -> None:
+        super().__init__()
+        if objective not in ("consistency", "regression"):
+            raise ValueError(f"objective must be 'consistency' or 'regression', got {objective!r}")
+        self.cfg, self.schedule, self.objective = cfg, schedule, objective
+        self.encoder = ConditionEncoder(cfg)
+        d = self.encoder.condition_size
+        if objective == "consistency":
+            self.score = ScoreNet(cfg, d, schedule)
+            self.consistency = ConsistencyNet(cfg, d, schedule)
+        else:
+            self.regression = RegressionHead(cfg, d)

@@ -1,0 +1,77 @@
+"""Run a trained LLGD model on samples in torch: the condition once, then the numpy samplers
+of ``core.sampler`` (the same loop the service runs with ONNX Runtime)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from core.encoding import GRASP_VECTOR_SIZE
+from core.grasp import Grasp
+from core.sampler import consistency_sample, default_time_points, ode_sample
+
+from .data.sample import Sample
+from .networks import LLGD
+from .pipeline import model_image, normalise, transform_for, vectors_to_image
+from .text import TextFeatures
+
+SAMPLERS = ("consistency", "ode", "regression")
+
+
+class Predictor:
+    """``model`` in eval mode with its text features and the time points of each step count."""
+
+    def __init__(self, model: LLGD, text: TextFeatures, time_points: dict[int, list[float]] | None = None, batch_size: int = 128):
+        self.model = model.eval()
+        self.text = text
+        self.time_points = {int(k): list(v) for k, v in (time_points or {}).items()}
+        self.batch_size = batch_size
+
+    def points(self, steps: int) -> list[float]:
+        return self.time_points.get(steps) or default_time_points(steps, self.model.schedule)
+
+    @torch.inference_mode()
+    def condition(self, samples: Sequence[Sample], prompts: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(y (B, D), presence probability (B,)) for the samples (or other prompts on them)."""
+        prompts = [s.prompt for s in samples] if prompts is None else list(prompts)
+        size = self.model.cfg.input_size
+        ys, ps = [], []
+        for a in range(0, len(samples), self.batch_size):
+            chunk = samples[a : a + self.batch_size]
+            images = np.stack([model_image(s.image, size) for s in chunk])
+            text, mask = self.text.batch(prompts[a : a + self.batch_size])
+            y, presence, _ = self.model.encoder(torch.from_numpy(normalise(images)), text, mask)
+            ys.append(y.numpy())
+            ps.append(torch.sigmoid(presence).numpy())
+        return np.concatenate(ys), np.concatenate(ps)
+
+    def _net(self, module):
+        def call(x_t: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
+            with torch.inference_mode():
+                return module(torch.from_numpy(x_t), torch.from_numpy(t), torch.from_numpy(y)).numpy()
+
+        return call
+
+    def sample_vectors(self, y: np.ndarray, sampler: str, steps: int | None, seed: int) -> np.ndarray:
+        """(B, G) grasp vectors in the model-input frame, one per row of ``y``."""
+        rng = np.random.default_rng(seed)
+        if sampler == "consistency":
+            return consistency_sample(self._net(self.model.consistency), y, self.points(steps), self.model.schedule, rng, GRASP_VECTOR_SIZE)
+        if sampler == "ode":
+            return ode_sample(self._net(self.model.score), y, steps, self.model.schedule, rng, GRASP_VECTOR_SIZE)
+        if sampler == "regression":
+            with torch.inference_mode():
+                return self.model.regression(torch.from_numpy(y)).numpy()
+        raise ValueError(f"unknown sampler {sampler!r}; choose one of {', '.join(SAMPLERS)}")
+
+    def predict(
+        self, samples: Sequence[Sample], sampler: str = "consistency", steps: int | None = 3, seed: int = 0,
+        condition: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> list[Grasp]:
+        """One grasp per sample, in the sample image's own pixels."""
+        y, _ = condition if condition is not None else self.condition(samples)
+        vectors = self.sample_vectors(y, sampler, steps, seed)
+        size = self.model.cfg.input_size
+        return [vectors_to_image(v[None], transform_for(s.image, size))[0] for s, v in zip(samples, vectors)]

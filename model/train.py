@@ -1,0 +1,367 @@
+"""Train LLGD: the condition encoder, the score network and the consistency model jointly
+(or the direct-regression baseline), on a packed synthetic training set.
+
+    python -m model.train --set run_dir=runs/default                    # one process
+    torchrun --nproc_per_node 2 -m model.train --set run_dir=runs/ddp    # DDP (gloo on CPU, nccl on GPU)
+    python -m model.train --set run_dir=runs/default --resume           # go on from the last checkpoint
+
+Writes to ``run_dir``: ``config.json``, ``log.jsonl`` (losses, throughput, validation),
+``checkpoint.pt`` (everything needed to resume), ``model.pt`` (the EMA weights with their
+config and tuned time points: what evaluation and export read) and ``curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from core.metrics import success_rate
+from core.grasp import is_success
+from core.sampler import default_time_points
+from core.schedule import NoiseSchedule
+
+from . import trainset
+from .config import TrainConfig, load_config
+from .data.synthetic import SyntheticDataset
+from .losses import Batch, objective_losses
+from .networks import LLGD, ModelConfig
+from .pipeline import normalise
+from .predict import Predictor
+from .text import TextFeatures, pad_features
+
+CHECKPOINT = "checkpoint.pt"
+WEIGHTS = "model.pt"
+
+
+def schedule_of(cfg: TrainConfig) -> NoiseSchedule:
+    return NoiseSchedule(T=cfg.T, eps=cfg.eps, beta_min=cfg.beta_min, beta_max=cfg.beta_max, sigma_data=cfg.sigma_data)
+
+
+class Objective(nn.Module):
+    """The model and its losses as one forward, so that DDP can wrap it."""
+
+    def __init__(self, model: LLGD, cfg: TrainConfig) -> None:
+        super().__init__()
+        self.model = model
+        self.cfg = cfg
+        self.register_buffer("boundaries", torch.tensor(model.schedule.boundaries(cfg.N), dtype=torch.float32), persistent=False)
+
+    def forward(self, batch: Batch, target: LLGD | None) -> dict[str, torch.Tensor]:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16 and batch.image.device.type == "cpu"):
+            return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma, self.cfg.detection_weighting)
+
+
+def total_loss(losses: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tensor:
+    """L_total = L_consistency + L_detection (the paper) + L_score (the teacher, trained
+    jointly) + the grounding and presence heads."""
+    main = sum(losses[k] for k in ("consistency", "detection", "score") if k in losses)
+    return main + cfg.grounding_weight * losses["grounding"] + cfg.presence_weight * losses["presence"]
+
+
+def make_batch(data: trainset.PackedSet, idx: np.ndarray, rng: np.random.Generator) -> Batch:
+    """A training batch; one ground-truth grasp is drawn per sample (targets have several)."""
+    images = torch.from_numpy(normalise(np.asarray(data.images[np.sort(idx)])))
+    order = np.argsort(np.argsort(idx))  # memmap reads go in index order; restore the draw order
+    images = images[torch.from_numpy(order)].contiguous(memory_format=torch.channels_last)
+    idx = np.asarray(idx)
+    text, mask = pad_features([data.text[data.prompt_ids[i]] for i in idx])
+    counts = data.counts[idx]
+    pick = (rng.random(len(idx)) * np.maximum(counts, 1)).astype(np.int64)
+    x0 = data.grasps[idx, pick]
+    return Batch(
+        image=images, text=text, text_mask=mask,
+        present=torch.from_numpy(data.present[idx] & (counts > 0)), x0=torch.from_numpy(x0),
+        anchor=torch.from_numpy(data.anchors[idx]),
+    )
+
+
+def lr_at(cfg: TrainConfig, step: int, progress: float) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+@torch.no_grad()
+def ema_update(ema: nn.Module, model: nn.Module, decay: float, step: int | None = None) -> None:
+    """e <- decay e + (1 - decay) p; with ``step``, the decay ramps up as (1 + step) / (10 +
+    step) so that early averages do not hold on to the random initialisation."""
+    if step is not None:
+        decay = min(decay, (1.0 + step) / (10.0 + step))
+    for e, p in zip(ema.parameters(), model.parameters()):
+        e.lerp_(p.detach(), 1.0 - decay)
+    for e, b in zip(ema.buffers(), model.buffers()):
+        e.copy_(b)
+
+
+def validate(predictor: Predictor, samples: list, steps_list=(1, 3), seed: int = 0) -> dict[str, float]:
+    present = [s for s in samples if s.present]
+    cond = predictor.condition(present)
+    out = {}
+    for steps in steps_list:
+        preds = predictor.predict(present, "consistency", steps, seed, condition=cond)
+        out[f"val_success_{steps}"] = success_rate(is_success(p, s.grasps) for p, s in zip(preds, present))
+    return out
+
+
+def tune_time_points(predictor: Predictor, samples: list, steps_list, seeds=(0, 1), log=print) -> dict[int, list[float]]:
+    """Greedy choice of each step count's time points on the validation set: T first, then
+    each next point from a grid below the last, keeping the one with the best success
+    (averaged over ``seeds``). Longer schedules extend the best shorter one, so that more
+    steps never do worse on validation than fewer."""
+    present = [s for s in samples if s.present]
+    cond = predictor.condition(present)
+    schedule = predictor.model.schedule
+
+    def score(points: list[float]) -> float:
+        predictor.time_points[len(points)] = points
+        total = 0.0
+        for seed in seeds:
+            preds = predictor.predict(present, "consistency", len(points), seed, condition=cond)
+            total += success_rate(is_success(p, s.grasps) for p, s in zip(preds, present))
+        return total / len(seeds)
+
+    grid = [float(t) for t in np.geomspace(schedule.T * 0.9, schedule.eps * 3, 24).round(2)]
+    best_points, best = [schedule.T], score([schedule.T])
+    chosen: dict[int, list[float]] = {1: best_points}
+    log(f"time points: 1 step {best_points}: {best:.3f}")
+    longest = max(steps_list)
+    for steps in range(2, longest + 1):
+        # leave enough smaller grid points for the steps still to come
+        usable = grid[: len(grid) - (longest - steps)]
+        options = [(score(best_points + [t]), t) for t in usable if t < best_points[-1]]
+        value, t = max(options)  # ties: the larger t
+        best_points = best_points + [t]
+        best = value
+        chosen[steps] = best_points
+        log(f"time points: {steps} steps {best_points}: {best:.3f}")
+    predictor.time_points = dict(chosen)
+    return {k: v for k, v in chosen.items()}
+
+
+def save_curves(log_path: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r.get("kind") == "train"]
+    val = [r for r in rows if r.get("kind") == "val"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for key in ("score", "consistency", "detection", "grounding", "presence"):
+        pts = [(r["step"], r[key]) for r in train if key in r]
+        if pts:
+            axes[0].plot(*zip(*pts), label=key)
+    axes[0].set_yscale("log"), axes[0].set_xlabel("step"), axes[0].set_title("training losses"), axes[0].legend()
+    for key in ("val_success_1", "val_success_3"):
+        pts = [(r["step"], r[key]) for r in val if key in r]
+        if pts:
+            axes[1].plot(*zip(*pts), marker="o", label=key)
+    axes[1].set_xlabel("step"), axes[1].set_ylim(0, 1), axes[1].set_title("validation success")
+    if val:
+        axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
+def save_weights(path: Path, ema: LLGD, cfg: TrainConfig, time_points: dict[int, list[float]], extra: dict[str, Any]) -> None:
+    """The inference weights only (the frozen text encoder comes from its package)."""
+    torch.save(
+        {
+            "format": "llgd-weights/1",
+            "objective": cfg.objective,
+            "model_config": cfg.model.to_dict(),
+            "schedule": schedule_of(cfg).as_dict(),
+            "time_points": {str(k): v for k, v in time_points.items()},
+            "state_dict": ema.state_dict(),
+            "train_config": cfg.to_dict(),
+            **extra,
+        },
+        path,
+    )
+
+
+def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[str, Any]]:
+    """(model in eval mode, time points, the whole record) from a ``model.pt``."""
+    record = torch.load(path, map_location="cpu", weights_only=True)
+    if record.get("format") != "llgd-weights/1":
+        raise ValueError(f"{path} is not an LLGD weights file (format {record.get('format')!r})")
+    model = LLGD(ModelConfig(**record["model_config"]), NoiseSchedule.from_dict(record["schedule"]), record["objective"])
+    model.load_state_dict(record["state_dict"])
+    return model.eval(), {int(k): v for k, v in record["time_points"].items()}, record
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Train LLGD on the synthetic dataset.")
+    parser.add_argument("--config", help="JSON file with TrainConfig fields")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    parser.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config, args.set)
+    train(cfg, resume=args.resume)
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> Path:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    distributed = world > 1
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() and distributed else torch.device("cpu")
+    if distributed:
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    elif distributed and device.type == "cpu":
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // world))
+    main_rank = rank == 0
+    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if main_rank else (lambda msg: None)
+
+    run = Path(cfg.run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed + rank)
+    rng = np.random.default_rng([cfg.seed, rank])
+
+    text = TextFeatures()
+    if main_rank:
+        (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        trainset.build(Path(cfg.cache_dir), "train", cfg.train_seed, cfg.train_samples, cfg.model.input_size, cfg.data_workers, text, log)
+    if distributed:
+        dist.barrier()
+    folder = Path(cfg.cache_dir) / trainset.folder_name("train", cfg.train_seed, cfg.train_samples, cfg.model.input_size)
+    data = trainset.load(folder)
+    log(f"training set: {len(data)} samples, {len(data.prompts)} distinct prompts, {folder}")
+    val_samples = list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed)) if main_rank else []
+
+    model = LLGD(cfg.model, schedule_of(cfg), cfg.objective).to(memory_format=torch.channels_last)
+    ema = copy.deepcopy(model).eval().requires_grad_(False)  # evaluated and exported
+    target = copy.deepcopy(model).eval().requires_grad_(False)  # θ⁻ of L_consistency
+    objective = Objective(model, cfg).to(device)
+    net: nn.Module = nn.parallel.DistributedDataParallel(objective) if distributed else objective
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n_params = sum(p.numel() for p in model.parameters())
+    log(f"model: {n_params / 1e6:.2f} M trained parameters, objective {cfg.objective}, {world} process(es)")
+
+    step, elapsed_before = 0, 0.0
+    ckpt_path = run / CHECKPOINT
+    if resume and ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        target.load_state_dict(ckpt["target"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, elapsed_before = ckpt["step"], ckpt["elapsed"]
+        rng = np.random.default_rng([cfg.seed, rank, step])
+        log(f"resumed from {ckpt_path} at step {step} ({elapsed_before / 60:.1f} min)")
+    elif resume:
+        log(f"--resume: no {ckpt_path}, starting afresh")
+
+    budget = cfg.max_minutes * 60.0
+    start = time.perf_counter() - elapsed_before
+    last_eval = last_ckpt = time.perf_counter()
+    log_file = open(run / "log.jsonl", "a") if main_rank else None
+    window = {"t": time.perf_counter(), "n": 0}
+    running: dict[str, float] = {}
+    bar = None
+    if main_rank:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.max_steps or None, initial=step, unit="step", file=sys.stderr, mininterval=2 if sys.stderr.isatty() else 60)
+
+    def save_checkpoint() -> None:
+        torch.save(
+            {"model": model.state_dict(), "ema": ema.state_dict(), "target": target.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+             "elapsed": time.perf_counter() - start, "config": cfg.to_dict()},
+            run / (CHECKPOINT + ".tmp"),
+        )
+        os.replace(run / (CHECKPOINT + ".tmp"), ckpt_path)
+
+    def finished() -> bool:
+        over_time = time.perf_counter() - start >= budget
+        over_steps = bool(cfg.max_steps) and step >= cfg.max_steps
+        flag = torch.tensor(int(over_time or over_steps))
+        if distributed:  # every rank stops at the same step
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
+    model.train()
+    while not finished():
+        progress = max((time.perf_counter() - start) / budget, step / cfg.max_steps if cfg.max_steps else 0.0)
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(cfg, step, progress)
+        batch = make_batch(data, rng.integers(0, len(data), cfg.batch_size), rng)
+        losses = net(batch, target)
+        loss = total_loss(losses, cfg)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: v.item() for k, v in losses.items()})}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        ema_update(ema, model, cfg.ema_decay, step)
+        ema_update(target, model, cfg.target_ema_decay)
+        step += 1
+        window["n"] += cfg.batch_size * world
+        for k, v in losses.items():
+            running[k] = 0.9 * running.get(k, v.item()) + 0.1 * v.item()
+
+        if not main_rank:
+            continue
+        bar.update(1)
+        if step % cfg.log_every == 0:
+            now = time.perf_counter()
+            rate = window["n"] / (now - window["t"])
+            window.update(t=now, n=0)
+            bar.set_postfix({k: f"{v:.3f}" for k, v in running.items()} | {"img/s": f"{rate:.0f}"})
+            row = {"kind": "train", "step": step, "minutes": (now - start) / 60, "lr": optimizer.param_groups[0]["lr"],
+                   "loss": loss.item(), "grad_norm": float(grad_norm), "samples_per_s": rate} | {k: v.item() for k, v in losses.items()}
+            log_file.write(json.dumps(row) + "\n")
+            log_file.flush()
+        if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_minutes * 60:
+            save_checkpoint()
+            last_ckpt = time.perf_counter()
+        if cfg.objective == "consistency" and time.perf_counter() - last_eval >= cfg.eval_every_minutes * 60:
+            result = validate(Predictor(ema, text), val_samples)
+            ema.eval()
+            log_file.write(json.dumps({"kind": "val", "step": step, "minutes": (time.perf_counter() - start) / 60} | result) + "\n")
+            log_file.flush()
+            bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in result.items()))
+            last_eval = time.perf_counter()
+            model.train()
+
+    if bar is not None:
+        bar.close()
+    minutes = (time.perf_counter() - start) / 60
+    if main_rank:
+        save_checkpoint()
+        time_points: dict[int, list[float]] = {1: [cfg.T]}
+        if cfg.objective == "consistency":
+            predictor = Predictor(ema, text)
+            time_points = tune_time_points(predictor, val_samples, cfg.tune_steps, log=log)
+            result = validate(predictor, val_samples, steps_list=(1, 3, 10))
+            log_file.write(json.dumps({"kind": "val", "step": step, "minutes": minutes} | result) + "\n")
+            log(", ".join(f"{k} {v:.3f}" for k, v in result.items()))
+        log_file.close()
+        hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}"
+        save_weights(run / WEIGHTS, ema, cfg, time_points, {"steps": step, "train_minutes": minutes, "hardware": hardware})
+        save_curves(run / "log.jsonl", run / "curves.png")
+        log(f"done: {step} steps in {minutes:.1f} min; weights in {run / WEIGHTS}")
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return run / WEIGHTS
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""The bundle at run time: ONNX Runtime sessions, the tokenizer and the manifest's facts.
+Imports ``core`` only (never torch, ``model`` or ``export``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from core.encoding import InputTransform, normalise_images
+from core.grasp import Grasp
+from core.manifest import Manifest, load_manifest
+from core.sampler import consistency_sample, default_time_points, ode_sample
+
+
+@dataclass
+class Encoded:
+    condition: np.ndarray  # (B, D)
+    presence: np.ndarray  # (B,) probability that the prompt's target is in the image
+    truncated: list[bool]  # whether each prompt was cut at the manifest's max_tokens
+
+
+class Bundle:
+    """A verified model bundle, ready to run. ``threads`` sets ONNX Runtime's intra-op
+    threads for each session (0: ONNX Runtime's default)."""
+
+    def __init__(self, folder: str | Path, threads: int = 0) -> None:
+        import onnxruntime as ort
+        from tokenizers import Tokenizer
+
+        self.folder = Path(folder)
+        self.manifest: Manifest = load_manifest(self.folder)  # refuses altered files, newer formats
+        m = self.manifest
+        self.schedule = m.schedule.build()
+        self.encoding = m.encoding.build()
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+
+        def session(name: str):
+            return ort.InferenceSession(str(self.folder / m.graphs[name].file), options, providers=["CPUExecutionProvider"])
+
+        self.encoder, self.consistency, self.score = session("encoder"), session("consistency"), session("score")
+        self.tokenizer = Tokenizer.from_file(str(self.folder / m.text.tokenizer))
+        self.tokenizer.enable_truncation(m.text.max_tokens)
+        self.tokenizer.no_padding()
+
+    # --- inputs -------------------------------------------------------------------------
+
+    def transform(self, image_size: tuple[int, int]) -> InputTransform:
+        p = self.manifest.preprocess
+        return InputTransform(image_size, p.input_size, p.resize)  # type: ignore[arg-type]
+
+    def model_images(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """(B, 3, S, S) float32 from RGB uint8 images of any sizes, as the manifest says."""
+        p = self.manifest.preprocess
+        squares = [self.transform((im.shape[1], im.shape[0])).apply(im, p.pad_value) for im in images]
+        return normalise_images(np.stack(squares), p.mean, p.std)
+
+    def tokens(self, prompts: Sequence[str]) -> tuple[np.ndarray, np.ndarray, list[bool]]:
+        encs = self.tokenizer.encode_batch(list(prompts))
+        length = max(len(e.ids) for e in encs)
+        ids = np.zeros((len(encs), length), np.int64)
+        mask = np.zeros((len(encs), length), np.int64)
+        for i, e in enumerate(encs):
+            ids[i, : len(e.ids)] = e.ids
+            mask[i, : len(e.ids)] = 1
+        return ids, mask, [len(e.overflowing) > 0 for e in encs]
+
+    # --- the networks ---------------------------------------------------------------------
+
+    def encode(self, images: Sequence[np.ndarray], prompts: Sequence[str]) -> Encoded:
+        ids, mask, truncated = self.tokens(prompts)
+        condition, presence = self.run_encoder(self.model_images(images), ids, mask)
+        return Encoded(condition, presence, truncated)
+
+    def run_encoder(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(condition (B, D), presence (B,)) from model-ready arrays (``model_images``,
+        ``tokens``): ``encode`` in parts, so the service can time each one."""
+        condition, presence = self.encoder.run(None, {"image": images, "input_ids": ids, "attention_mask": mask})
+        return condition, presence
+
+    def f(self, x_t: np.ndarray, t: np.ndarray, condition: np.ndarray) -> np.ndarray:
+        return self.consistency.run(None, {"x_t": x_t, "t": t, "condition": condition})[0]
+
+    def s(self, x_t: np.ndarray, t: np.ndarray, condition: np.ndarray) -> np.ndarray:
+        return self.score.run(None, {"x_t": x_t, "t": t, "condition": condition})[0]
+
+    def time_points(self, steps: int) -> list[float]:
+        points = self.manifest.time_points.get(steps)
+        if points is None:
+            raise ValueError(f"this bundle has time points for {sorted(self.manifest.time_points)} steps, not {steps}")
+        return points
+
+    def points(self, steps: int) -> list[float]:
+        """The time points ``sample`` uses: the manifest's tuned ones for ``steps`` when it
+        stores them, else ``core.sampler.default_time_points`` (the same rule as
+        ``model.predict.Predictor.points``, so evaluation and service agree)."""
+        return self.manifest.time_points.get(steps) or default_time_points(steps, self.schedule)
+
+    def sample(self, condition: np.ndarray, sampler: str, steps: int, rng: np.random.Generator) -> np.ndarray:
+        """(B, G) grasp vectors in the model-input frame, one per row of ``condition``."""
+        size = self.manifest.encoding.size
+        if sampler == "consistency":
+            return consistency_sample(self.f, condition, self.points(steps), self.schedule, rng, size)
+        if sampler == "ode":
+            return ode_sample(self.s, condition, steps, self.schedule, rng, size)
+        raise ValueError(f"unknown sampler {sampler!r}; choose 'consistency' or 'ode'")
+
+    def to_image(self, vectors: np.ndarray, image_size: tuple[int, int]) -> list[Grasp]:
+        """Grasps in the original image's pixels from (K, G) model vectors."""
+        s = self.manifest.preprocess.input_size
+        tf = self.transform(image_size)
+        return [tf.to_image(g) for g in self.encoding.decode(vectors, (s, s))]

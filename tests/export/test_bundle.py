@@ -1,0 +1,124 @@
+"""Export of a tiny model: the bundle round-trips, verifies itself, refuses altered files and
+newer formats, takes dynamic batch sizes, and runs where torch cannot be imported."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from core.manifest import FORMAT_VERSION, BundleError, load_manifest
+from core.schedule import NoiseSchedule
+from export.__main__ import main as export_main
+from model.config import TrainConfig
+from model.networks import LLGD, ModelConfig
+from model.train import save_weights
+from service.runtime import Bundle
+
+ROOT = Path(__file__).parents[2]
+TINY = dict(input_size=64, width=8, dim=32, heads=2, fusion_layers=1, condition_dim=32, hidden=32, local_grid=3)
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("export")
+    torch.manual_seed(0)
+    cfg = TrainConfig(model=ModelConfig(**TINY))
+    model = LLGD(cfg.model, NoiseSchedule()).eval()
+    points = {1: [1000.0], 2: [1000.0, 100.0], 3: [1000.0, 300.0, 30.0]}
+    save_weights(tmp / "model.pt", model, cfg, points, {"steps": 0, "train_minutes": 0.0, "hardware": "test"})
+    out = tmp / "bundle"
+    assert export_main(["--checkpoint", str(tmp / "model.pt"), "--out", str(out), "--parity-samples", "12"]) == 0
+    return out
+
+
+def test_bundle_holds_the_contract(bundle_dir):
+    names = {p.name for p in bundle_dir.iterdir()}
+    assert names == {"encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json", "manifest.json"}
+    m = load_manifest(bundle_dir)
+    assert m.format_version == FORMAT_VERSION and set(m.files) == names - {"manifest.json"}
+    assert m.parity["passed"] and m.parity["random"]["condition"] <= 1e-4
+    assert m.time_points[3] == [1000.0, 300.0, 30.0] and m.preprocess.input_size == 64
+    tok = json.loads((bundle_dir / "tokenizer.json").read_text())
+    assert tok["truncation"]["max_length"] == m.text.max_tokens and tok["padding"] is None
+
+
+@pytest.mark.parametrize("batch", [1, 3, 64])
+def test_dynamic_batch_sizes(bundle_dir, batch):
+    b = Bundle(bundle_dir)
+    rng = np.random.default_rng(batch)
+    images = [rng.integers(0, 255, (48 + i, 80, 3), dtype=np.uint8) for i in range(batch)]
+    prompts = ["grasp the red mug by its handle", "pick up the ball"] * batch
+    enc = b.encode(images, prompts[:batch])
+    assert enc.condition.shape == (batch, b.manifest.condition_size) and enc.presence.shape == (batch,)
+    assert np.all((enc.presence >= 0) & (enc.presence <= 1))
+    x0 = b.sample(enc.condition, "consistency", 3, rng)
+    assert x0.shape == (batch, 6) and np.isfinite(x0).all()
+    assert b.sample(enc.condition, "ode", 4, rng).shape == (batch, 6)
+
+
+@pytest.mark.parametrize("name", ["encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json"])
+def test_a_flipped_byte_is_refused_naming_the_file(bundle_dir, tmp_path, name):
+    copy = tmp_path / "bundle"
+    copy.mkdir()
+    for p in bundle_dir.iterdir():
+        (copy / p.name).write_bytes(p.read_bytes())
+    data = bytearray((copy / name).read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (copy / name).write_bytes(bytes(data))
+    with pytest.raises(BundleError, match=name.replace(".", r"\.")):
+        Bundle(copy)
+
+
+def test_a_newer_format_is_refused(bundle_dir, tmp_path):
+    copy = tmp_path / "bundle"
+    copy.mkdir()
+    for p in bundle_dir.iterdir():
+        (copy / p.name).write_bytes(p.read_bytes())
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["format_version"] = FORMAT_VERSION + 1
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="newer"):
+        load_manifest(copy)
+
+
+def test_missing_file_and_missing_manifest(bundle_dir, tmp_path):
+    with pytest.raises(BundleError, match="no manifest.json"):
+        load_manifest(tmp_path)
+    copy = tmp_path / "bundle"
+    copy.mkdir()
+    for p in bundle_dir.iterdir():
+        if p.name != "score.onnx":
+            (copy / p.name).write_bytes(p.read_bytes())
+    with pytest.raises(BundleError, match="score.onnx is missing"):
+        load_manifest(copy)
+
+
+def test_the_bundle_runs_without_torch(bundle_dir):
+    """A fresh process where torch, transformers and sentence-transformers cannot be
+    imported loads the bundle through service/ and samples grasps."""
+    script = textwrap.dedent(f"""
+        import sys, importlib.abc
+        class Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("torch", "transformers", "sentence_transformers", "model", "export"):
+                    raise ImportError("blocked: " + name)
+        sys.meta_path.insert(0, Block())
+        import numpy as np
+        from service.runtime import Bundle
+        b = Bundle({str(bundle_dir)!r})
+        enc = b.encode([np.full((60, 90, 3), 120, np.uint8)], ["grasp the mug"])
+        x0 = b.sample(enc.condition, "consistency", 3, np.random.default_rng(0))
+        g = b.to_image(x0, (90, 60))[0]
+        assert not any(m.split(".")[0] in ("torch", "transformers", "sentence_transformers") for m in sys.modules)
+        print("ok", g.width > 0)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "ok True"

@@ -1,0 +1,62 @@
+"""model.evaluate end to end on a tiny (untrained) model and few samples: every row the
+issue asks for is there, with the right counts, and the CLI writes the JSON."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from core.schedule import NoiseSchedule
+from model.config import TrainConfig
+from model.evaluate import CONSISTENCY_STEPS, ODE_STEPS, main, swapped
+from model.data.synthetic import SyntheticDataset
+from model.networks import LLGD, ModelConfig
+from model.train import save_weights
+
+TINY = dict(input_size=64, width=8, dim=32, heads=2, fusion_layers=1, condition_dim=32, hidden=32, local_grid=3)
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    torch.manual_seed(0)
+    paths = {}
+    for objective in ("consistency", "regression"):
+        cfg = TrainConfig(objective=objective, model=ModelConfig(**TINY))
+        model = LLGD(cfg.model, NoiseSchedule(), objective)
+        paths[objective] = tmp / f"{objective}.pt"
+        save_weights(paths[objective], model, cfg, {1: [1000.0], 3: [1000.0, 200.0, 20.0]}, {})
+    return paths
+
+
+def test_evaluation_json(weights, tmp_path):
+    out = tmp_path / "eval.json"
+    main(["--checkpoint", str(weights["consistency"]), "--regression", str(weights["regression"]),
+          "--json", str(out), "--samples", "30"])
+    result = json.loads(out.read_text())
+    rows = {(r["sampler"], r["steps"], r["split"]): r for r in result["rows"]}
+    for split in ("test_seen", "test_unseen"):
+        n_present = sum(s.present for s in SyntheticDataset(split, 30))
+        for steps in CONSISTENCY_STEPS:
+            assert rows[("consistency", steps, split)]["n"] == n_present
+        for steps in ODE_STEPS:
+            assert 0 <= rows[("ode", steps, split)]["success"] <= 1
+        assert rows[("regression", None, split)]["n"] == n_present
+        assert rows[("consistency-swapped", 3, split)]["n"] < n_present  # one-object scenes left out
+        assert rows[("consistency", 3, split)]["latency_ms"] > 0
+    assert {r["split"] for r in result["presence"]} == {"test_seen", "test_unseen"}
+    assert all(0 <= r["auroc"] <= 1 and r["n"] == 30 for r in result["presence"])
+    assert {r["kind"] for r in result["by_kind"]} == {"combination", "template", "synonym"}
+    assert "whole" in {r["part"] for r in result["by_part"]}
+    assert {(r["sampler"], r["steps"]) for r in result["summary"]} >= {("consistency", 3), ("regression", None)}
+
+
+def test_swapped_prompts_name_another_object():
+    ds = SyntheticDataset("test_seen", 40)
+    present = [s for s in ds if s.present]
+    kept, prompts = swapped(ds, present)
+    assert kept and len(kept) == len(prompts)
+    assert all(len(s.meta["objects"]) > 1 for s in kept)
+    assert sum(p != s.prompt for p, s in zip(prompts, kept)) > 0.8 * len(kept)

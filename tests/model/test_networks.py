@@ -1,0 +1,121 @@
+"""The networks: shapes, the exact boundary condition, the frozen text encoder, and that the
+condition really depends on the prompt."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from core.encoding import GRASP_VECTOR_SIZE
+from core.schedule import NoiseSchedule
+from model.networks import LLGD, ModelConfig, sinusoidal_2d
+from model.text import TextEncoder, TextFeatures, load_tokenizer, padded_length, tokenize
+
+TINY = dict(input_size=64, width=8, dim=32, heads=2, fusion_layers=1, condition_dim=32, hidden=32, local_grid=3)
+
+
+@pytest.fixture(scope="module")
+def text() -> TextFeatures:
+    return TextFeatures()
+
+
+def tiny(**overrides) -> LLGD:
+    torch.manual_seed(0)
+    return LLGD(ModelConfig(**(TINY | overrides)), NoiseSchedule()).eval()
+
+
+def test_text_encoder_is_the_real_frozen_minilm(text):
+    enc = text.encoder
+    assert sum(p.numel() for p in enc.parameters()) > 22_000_000
+    assert not any(p.requires_grad for p in enc.parameters())
+    enc.train()
+    assert not enc.bert.training  # dropout stays off
+    ids, mask = tokenize(load_tokenizer(), ["grasp the red mug", "pick up the knife by its handle please"])
+    assert ids[0, 0].item() == 101 and mask.shape == ids.shape  # [CLS] first, padded batch
+    feats = enc(ids, mask)
+    assert feats.shape == (2, ids.shape[1], 384)
+
+
+def test_text_features_are_cached_and_padded(text):
+    feats, mask = text.batch(["grasp the mug", "grasp the red mug by the handle"])
+    assert feats.shape[1] == padded_length(int(mask.sum(1).max())) and feats.shape[1] % 8 == 0
+    assert mask[0].sum() < mask[1].sum()
+    again, _ = text.batch(["grasp the mug"])
+    assert torch.equal(again[0, : int(mask[0].sum())], feats[0, : int(mask[0].sum())])
+
+
+def test_tokenizer_truncates_long_prompts():
+    ids, _ = tokenize(load_tokenizer(12), ["grasp " * 100])
+    assert ids.shape[1] == 12
+
+
+@pytest.mark.parametrize("encoder", ["cnn", "vit"])
+def test_shapes(encoder, text):
+    model = tiny(encoder=encoder, vit_patch=8, vit_depth=1)
+    feats, mask = text.batch(["grasp the mug", "grab the blue ball"])
+    y, presence, logits = model.encoder(torch.randn(2, 3, 64, 64), feats, mask)
+    assert y.shape == (2, model.encoder.condition_size) and presence.shape == (2,)
+    assert logits.shape == (2, (64 // model.encoder.image.stride) ** 2)
+    x = torch.randn(2, GRASP_VECTOR_SIZE)
+    t = torch.tensor([1000.0, 37.0])
+    assert model.consistency(x, t, y).shape == (2, GRASP_VECTOR_SIZE)
+    assert model.score(x, t, y).shape == (2, GRASP_VECTOR_SIZE)
+
+
+@pytest.mark.parametrize("coords", [True, False])
+def test_boundary_condition_holds_exactly(coords):
+    """f_θ(x, ε, y) == x to the last bit, whatever x and y (c_skip(ε) = 1, c_out(ε) = 0)."""
+    model = tiny(coords=coords)
+    y = torch.randn(5, model.encoder.condition_size) * 3
+    x = torch.randn(5, GRASP_VECTOR_SIZE) * 2
+    eps = torch.full((5,), model.schedule.eps)
+    assert torch.equal(model.consistency(x, eps, y), x)
+    assert not torch.equal(model.consistency(x, eps + 5, y), x)
+
+
+def test_condition_depends_on_the_prompt(text):
+    model = tiny()
+    feats, mask = text.batch(["grasp the red mug", "grasp the blue knife by its handle"])
+    image = torch.randn(1, 3, 64, 64).repeat(2, 1, 1, 1)
+    y, _, logits = model.encoder(image, feats, mask)
+    assert not torch.allclose(y[0], y[1]) and not torch.allclose(logits[0], logits[1])
+
+
+def test_padding_does_not_change_the_condition(text):
+    """Padded text tokens are masked out: a prompt alone and in a batch with a longer one
+    give the same condition."""
+    model = tiny()
+    image = torch.randn(1, 3, 64, 64)
+    alone = model.encoder(image, *text.batch(["grasp the mug"]))[0]
+    feats, mask = text.batch(["grasp the mug", "pick up the green bottle by its neck next to the ball please"])
+    batched = model.encoder(image.repeat(2, 1, 1, 1), feats, mask)[0][:1]
+    assert torch.allclose(alone, batched, atol=1e-5)
+
+
+def test_positions_are_distinct():
+    pe = sinusoidal_2d(16, 16, 32)
+    assert pe.shape == (256, 32)
+    d = torch.cdist(pe, pe) + torch.eye(256) * 10
+    assert d.min() > 1e-3
+
+
+def test_regression_baseline_shares_the_encoder():
+    model = LLGD(ModelConfig(**TINY), NoiseSchedule(), objective="regression")
+    y = torch.randn(3, model.encoder.condition_size)
+    assert model.regression(y).shape == (3, GRASP_VECTOR_SIZE)
+    assert not hasattr(model, "consistency")
+    with pytest.raises(ValueError, match="objective"):
+        LLGD(ModelConfig(**TINY), NoiseSchedule(), objective="diffusion")
+
+
+def test_score_network_scales_like_a_score():
+    """s = -ε̂ / sqrt(1 - α_t): the same ε̂ gives a larger score at small t."""
+    model = tiny()
+    y = torch.zeros(2, model.encoder.condition_size)
+    x = torch.zeros(2, GRASP_VECTOR_SIZE)
+    s = model.score(x, torch.tensor([2.0, 900.0]), y)
+    eps_hat = model.score.net(x, torch.tensor([2.0, 900.0]), y)
+    alpha = model.schedule.alpha(torch.tensor([2.0, 900.0]))
+    assert torch.allclose(s, -eps_hat / (1 - alpha).sqrt()[:, None], rtol=1e-5)
+    assert np.isfinite(s.detach().numpy()).all()

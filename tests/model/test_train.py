@@ -1,0 +1,118 @@
+"""The trainer on a tiny config: losses fall, checkpoints resume, weights round-trip, the
+sampler is deterministic, and DDP runs with 2 CPU processes under torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from core.sampler import check_time_points
+from model.config import TrainConfig, apply_overrides
+from model.data.synthetic import SyntheticDataset
+from model.predict import Predictor
+from model.text import TextFeatures
+from model.train import WEIGHTS, ema_update, load_weights, train, tune_time_points
+
+TINY = [
+    "model.input_size=64", "model.width=8", "model.dim=32", "model.heads=2", "model.fusion_layers=1",
+    "model.condition_dim=32", "model.hidden=64", "model.local_grid=3", "train_samples=240", "val_samples=24",
+    "batch_size=16", "warmup_steps=5", "log_every=5", "data_workers=1", "tune_steps=2,3", "N=50", "lr=3e-3",
+    "eval_every_minutes=1000", "bf16=false",
+]
+
+
+def tiny_config(tmp_path: Path, *extra: str) -> TrainConfig:
+    return apply_overrides(TrainConfig(), TINY + [f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}", *extra])
+
+
+def _log(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("train")
+    return train(tiny_config(tmp, "max_steps=60")).parent
+
+
+def test_losses_fall(trained):
+    rows = [r for r in _log(trained) if r["kind"] == "train"]
+    assert len(rows) == 12
+    for key in ("detection", "grounding", "score"):  # per-batch values are noisy: compare means
+        first, last = (np.mean([r[key] for r in part]) for part in (rows[:4], rows[-4:]))
+        assert last < first, (key, first, last)
+    for name in ("config.json", "checkpoint.pt", WEIGHTS, "curves.png"):
+        assert (trained / name).stat().st_size > 0
+
+
+def test_weights_round_trip_and_deterministic_sampling(trained):
+    model, time_points, record = load_weights(trained / WEIGHTS)
+    assert record["steps"] == 60 and record["objective"] == "consistency"
+    for steps, points in time_points.items():
+        assert len(points) == steps and check_time_points(points, model.schedule)
+    samples = [s for s in SyntheticDataset("test_seen", 12) if s.present]
+    predictor = Predictor(model, TextFeatures(), time_points)
+    a = predictor.predict(samples, "consistency", 3, seed=5)
+    b = predictor.predict(samples, "consistency", 3, seed=5)
+    c = predictor.predict(samples, "consistency", 3, seed=6)
+    assert a == b and a != c
+    again, _, _ = load_weights(trained / WEIGHTS)
+    assert Predictor(again, TextFeatures(), time_points).predict(samples, "consistency", 3, seed=5) == a
+
+
+def test_resume_goes_on_from_the_checkpoint(trained, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes((trained / "checkpoint.pt").read_bytes())
+    cfg = tiny_config(tmp_path, "max_steps=70")
+    cfg.cache_dir = str(trained.parent / "cache")
+    train(cfg, resume=True)
+    rows = [r for r in _log(run) if r["kind"] == "train"]
+    assert [r["step"] for r in rows] == [65, 70]  # 60 steps were already done
+
+
+def test_ema_update():
+    model, ema = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    before = ema.weight.detach().clone()
+    ema_update(ema, model, decay=0.9)
+    assert torch.allclose(ema.weight, 0.9 * before + 0.1 * model.weight.detach())
+
+
+def test_time_point_tuning_extends_schedules(trained):
+    model, _, _ = load_weights(trained / WEIGHTS)
+    samples = list(SyntheticDataset("train", 30, seed=11))
+    chosen = tune_time_points(Predictor(model, TextFeatures()), samples, (4,), seeds=(0,), log=lambda m: None)
+    assert sorted(chosen) == [1, 2, 3, 4]
+    for steps in (2, 3, 4):
+        assert chosen[steps][: steps - 1] == chosen[steps - 1]  # each extends the shorter one
+        check_time_points(chosen[steps], model.schedule)
+
+
+def test_regression_baseline_trains(tmp_path):
+    weights = train(tiny_config(tmp_path, "objective=regression", "max_steps=10"))
+    model, time_points, _ = load_weights(weights)
+    assert model.objective == "regression" and time_points == {1: [1000.0]}
+
+
+def test_ddp_with_two_cpu_processes(tmp_path):
+    """torchrun, 2 processes, gloo: both ranks take part and stop together."""
+    overrides = TINY + [f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}", "max_steps=10", "threads=1"]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "model.train"]
+    for item in overrides:
+        cmd += ["--set", item]
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=Path(__file__).parents[2])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "2 process(es)" in proc.stderr
+    rows = [r for r in _log(tmp_path / "run") if r["kind"] == "train"]
+    assert rows[-1]["step"] == 10 and np.isfinite(rows[-1]["loss"])
+    assert rows[-1]["samples_per_s"] > 0
+    model, _, record = load_weights(tmp_path / "run" / WEIGHTS)
+    assert "x 2 process(es)" in record["hardware"]
