@@ -17,9 +17,10 @@ REGRESSION_DIR ?= models/regression
 BUNDLE_DIR ?= bundles/default
 TRAIN_ARGS ?=
 
-.PHONY: help install test sheet bench-data lock clean model evaluate bundle
+.PHONY: help install test sheet bench-data lock clean model evaluate bundle serve
 
 help:
+	@echo "make serve       install, build the default bundle if needed, and serve it on LLGD_HOST:LLGD_PORT (127.0.0.1:8000)"
 	@echo "make install     create $(VENV) with torch (CPU) and the train, serve and dev extras"
 	@echo "make test        install, then run the whole test suite (what CI runs)"
 	@echo "make sheet       install, then render a contact sheet of the synthetic test set to $(SHEET)"
@@ -55,6 +56,12 @@ evaluate: install
 
 bundle: install
 	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR)
+
+$(BUNDLE_DIR)/manifest.json: $(MODEL_DIR)/model.pt
+	$(MAKE) bundle
+
+serve: install $(BUNDLE_DIR)/manifest.json
+	LLGD_BUNDLE_DIR=$(BUNDLE_DIR) $(PY) -m service
 
 lock: install
 	$(PIP) install -q pip-tools

@@ -51,7 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     training = {k: record.get(k) for k in ("steps", "train_minutes", "hardware")} | {
         "data": "synthetic-v1 (model/data/synthetic)", "checkpoint_sha256": sha256_of(Path(args.checkpoint)),
     }
-    evaluation = json.loads(args.evaluation.read_text()).get("summary", {}) if args.evaluation else {}
+    evaluation = {}
+    if args.evaluation:  # the headline numbers of model.evaluate's JSON
+        full = json.loads(args.evaluation.read_text())
+        evaluation = {k: full[k] for k in ("summary", "presence", "by_part", "by_kind") if k in full}
     write_manifest(out, build_manifest(model, time_points, out, training, evaluation, {}, args.version))
 
     log(f"checking parity on random inputs and {args.parity_samples} evaluation samples")

@@ -72,8 +72,8 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
         diffs.pop("score", None)
     report["random"] = diffs
 
-    # Real samples: the same model inputs on both sides, then each side's whole pipeline
-    # (torch: model.predict; ONNX: service.runtime) with the same noise.
+    # Real samples: the same model inputs (the service's preprocessing and tokens) and the
+    # same noise on both sides; torch runs the networks, ONNX Runtime the bundle.
     samples = evaluation_samples(count)
     images, prompts = [s.image for s in samples], [s.prompt for s in samples]
     enc = bundle.encode(images, prompts)
@@ -82,16 +82,17 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
         m = torch.from_numpy(mask)
         y, p, _ = model.encoder(torch.from_numpy(bundle.model_images(images)), text(torch.from_numpy(ids), m), m)
     real = {"condition": _max_diff(enc.condition, y), "presence": _max_diff(enc.presence, torch.sigmoid(p))}
+    # The trainer's own pipeline keeps text features in float16: recorded, not a check.
     predictor = Predictor(model, TextFeatures(text))
-    y_torch, p_torch = predictor.condition(samples)
-    real["condition_vs_training_pipeline"] = _max_diff(enc.condition, y_torch)
+    real["condition_vs_float16_text_cache"] = _max_diff(enc.condition, predictor.condition(samples)[0])
     agree = {}
     for steps in PARITY_STEPS:
         predictor.time_points[steps] = bundle.time_points(steps)
-        torch_vec = predictor.sample_vectors(y_torch, "consistency", steps, 0)
+        torch_vec = predictor.sample_vectors(y.numpy(), "consistency", steps, 0)  # same noise
         flags_ort, ort_vec = decisions(bundle, samples, enc.condition, steps)
-        flags_torch = [is_success(g, s.grasps) for g, s in zip(predictor.predict(samples, "consistency", steps, 0, (y_torch, p_torch)), samples)]
-        real[f"x0_{steps}_steps"] = _max_diff(ort_vec, torch_vec)  # through each side's own condition
+        flags_torch = [is_success(g, s.grasps) for g, s in zip(
+            (bundle.to_image(v[None], (s.image.shape[1], s.image.shape[0]))[0] for v, s in zip(torch_vec, samples)), samples)]
+        real[f"x0_{steps}_steps"] = _max_diff(ort_vec, torch_vec)
         agree[str(steps)] = {"same": int(sum(a == b for a, b in zip(flags_ort, flags_torch))), "n": len(samples),
                              "success_onnx": float(np.mean(flags_ort)), "success_torch": float(np.mean(flags_torch))}
     report["real"] = real
@@ -115,13 +116,17 @@ def encoder_latency_ms(bundle: Bundle, samples, repeats: int = 30) -> float:
 
 def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
     """An int8 copy of the bundle (ONNX Runtime dynamic quantization of encoder.onnx), with
-    its latency and success next to float32's; ``kept`` when success drops <= 1 point."""
+    its latency and success next to float32's; ``kept`` when success drops by at most 1 point
+    and the encoder is faster."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     if out.exists():
         shutil.rmtree(out)
     shutil.copytree(folder, out)
-    quantize_dynamic(str(folder / "encoder.onnx"), str(out / "encoder.onnx"), weight_type=QuantType.QInt8)
+    # MatMul/Gemm only: the text encoder's weights are most of the bytes, and ONNX Runtime's
+    # dynamically quantized convolutions (ConvInteger) run slower than float32 ones here.
+    quantize_dynamic(str(folder / "encoder.onnx"), str(out / "encoder.onnx"), weight_type=QuantType.QInt8,
+                     op_types_to_quantize=["MatMul", "Gemm"])
     manifest = load_manifest(folder)
     files = dict(manifest.files) | {"encoder.onnx": sha256_of(out / "encoder.onnx")}
     write_manifest(out, manifest.model_copy(update={"files": files, "version": manifest.version + "-int8"}))
@@ -136,6 +141,7 @@ def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Calla
             report[name][f"success_{steps}"] = float(np.mean(flags))
     drop = max(report["float32"][f"success_{s}"] - report["int8"][f"success_{s}"] for s in PARITY_STEPS)
     report["max_success_drop"] = drop
-    report["kept"] = drop <= 0.01
+    report["speedup"] = report["float32"]["encoder_ms_batch1"] / report["int8"]["encoder_ms_batch1"]
+    report["kept"] = drop <= 0.01 and report["speedup"] > 1.0  # slower is never worth it
     log(f"int8: {report}")
     return report

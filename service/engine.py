@@ -1,0 +1,102 @@
+"""One grasp request, computed: bytes and fields in, merged grasps and stage timings out.
+
+Synchronous and CPU-bound: the app runs it on its worker threads, never on the event
+loop. The stages are those of DESIGN.md's "One request, as data":
+
+    decode      bytes -> RGB image (size limits, see imaging)
+    preprocess  letterbox/resize + normalise as the manifest says; tokenize the prompt
+    encode      encoder.onnx once -> condition (1, D) and presence
+    denoise     K = LLGD_HYPOTHESES noise draws in ONE batch: the condition repeated K
+                times, Algorithm 1 (or the teacher ODE) -> (K, 6) vectors -> rectangles in
+                the original image -> merged and ranked (see merge)
+
+Below ``min_presence`` nothing is denoised: the answer is "not found", with no grasps.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from core.grasp import Grasp
+
+from . import imaging
+from .merge import Ranked, merge
+from .runtime import Bundle
+
+
+@dataclass
+class Answer:
+    presence: float
+    found: bool
+    grasps: list[Ranked]
+    image_size: tuple[int, int]  # (W, H) of the decoded image: the grasps' frame
+    truncated: bool
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def inside(g: Grasp, width: int, height: int) -> Grasp:
+    """The grasp with its centre moved into the image (a letterboxed model can place one in
+    the padding); the size and angle are kept, the rectangle may reach past the border as
+    ground-truth labels do."""
+    x, y = min(max(g.x, 0.0), float(width)), min(max(g.y, 0.0), float(height))
+    return g if (x, y) == (g.x, g.y) else Grasp(x, y, g.width, g.height, g.angle)
+
+
+class Engine:
+    def __init__(self, bundle: Bundle, hypotheses: int, min_presence: float, max_pixels: int) -> None:
+        self.bundle = bundle
+        self.hypotheses = hypotheses
+        self.min_presence = min_presence
+        self.max_pixels = max_pixels
+
+    def run(self, data: bytes, prompt: str, steps: int, num_grasps: int, seed: int, sampler: str) -> Answer:
+        b, clock = self.bundle, time.perf_counter
+        ms: dict[str, float] = {}
+        t = clock()
+        rgb = imaging.decode(data, self.max_pixels)  # (H, W, 3) uint8
+        h, w = rgb.shape[:2]
+        ms["decode"] = (clock() - t) * 1e3
+
+        t = clock()
+        images = b.model_images([rgb])  # (1, 3, S, S) float32
+        ids, mask, truncated = b.tokens([prompt])  # (1, L) int64 each
+        ms["preprocess"] = (clock() - t) * 1e3
+
+        t = clock()
+        condition, presence = b.run_encoder(images, ids, mask)  # (1, D), (1,)
+        if not (np.isfinite(presence).all() and np.isfinite(condition).all()):
+            raise RuntimeError("the encoder returned non-finite values")  # a model fault: a 500, logged
+        p = float(np.clip(presence.reshape(-1)[0], 0.0, 1.0))
+        ms["encode"] = (clock() - t) * 1e3
+
+        t = clock()
+        ranked: list[Ranked] = []
+        found = p >= self.min_presence
+        if found:
+            ranked = merge(self.hypotheses_in_image(condition, sampler, steps, seed, (w, h)), num_grasps)
+        ms["denoise"] = (clock() - t) * 1e3
+        return Answer(p, found, ranked, (w, h), truncated[0], ms)
+
+    def hypotheses_in_image(self, condition: np.ndarray, sampler: str, steps: int, seed: int,
+                            image_size: tuple[int, int]) -> list[Grasp]:
+        """K sampled rectangles in the original image, in sampling order (the seed fixes it)."""
+        batch = np.repeat(condition, self.hypotheses, axis=0)  # (K, D): one noise draw per row
+        vectors = self.bundle.sample(batch, sampler, steps, np.random.default_rng(seed))  # (K, 6)
+        vectors = vectors[np.isfinite(vectors).all(axis=1)]  # a diverged draw is dropped, not a 500
+        return [inside(g, *image_size) for g in self.bundle.to_image(vectors, image_size)]
+
+    def warm_up(self, steps: int) -> None:
+        """One real request through every network (encoder, consistency, score), so the first
+        client does not pay ONNX Runtime's first-run allocations."""
+        w, h = (640, 480) if self.max_pixels >= 640 * 480 else (int(self.max_pixels**0.5),) * 2
+        image = np.full((h, w, 3), 127, np.uint8)
+        cv2.circle(image, (w // 2, h // 2), max(1, h // 6), (40, 40, 200), -1)
+        _, jpeg = cv2.imencode(".jpg", image)
+        self.run(jpeg.tobytes(), "grasp the red mug by its handle", steps, 1, 0, "consistency")
+        condition = self.bundle.encode([image], ["warm up"]).condition
+        self.hypotheses_in_image(condition, "consistency", steps, 0, (w, h))  # even below min_presence
+        self.hypotheses_in_image(condition, "ode", 1, 0, (w, h))

@@ -1,0 +1,95 @@
+"""Settings: LLGD_* variables, defaults, and a start refused with one line naming a bad one."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.settings import MIB, SettingsError, available_cores, load_settings
+
+ROOT = Path(__file__).parents[2]
+
+
+@pytest.fixture(autouse=True)
+def clean_env(monkeypatch):
+    for name in list(os.environ):
+        if name.startswith("LLGD_"):
+            monkeypatch.delenv(name)
+
+
+def test_defaults():
+    s = load_settings()
+    assert str(s.bundle_dir) == "bundles/default" and (s.host, s.port) == ("127.0.0.1", 8000)
+    assert s.max_upload_bytes == 10 * MIB and s.max_pixels == 25_000_000
+    assert (s.max_concurrency, s.max_queue, s.hypotheses, s.default_steps) == (2, 16, 16, 3)
+    assert s.min_presence == 0.5 and s.api_key is None and s.log_level == "INFO"
+    assert s.onnx_threads == max(1, available_cores() // 2)
+
+
+def test_environment_variables_are_read(monkeypatch):
+    monkeypatch.setenv("LLGD_PORT", "9123")
+    monkeypatch.setenv("LLGD_API_KEY", "s3cret")
+    monkeypatch.setenv("LLGD_LOG_LEVEL", "debug")
+    monkeypatch.setenv("LLGD_THREADS", "3")
+    monkeypatch.setenv("LLGD_MAX_CONCURRENCY", "1")
+    s = load_settings()
+    assert s.port == 9123 and s.api_key.get_secret_value() == "s3cret" and s.log_level == "DEBUG"
+    assert s.onnx_threads == 3  # given explicitly: not derived from the cores
+    assert "s3cret" not in repr(s)
+
+
+@pytest.mark.parametrize(
+    "name,value",
+    [
+        ("LLGD_PORT", "eighty"),
+        ("LLGD_PORT", "70000"),
+        ("LLGD_MAX_CONCURRENCY", "0"),
+        ("LLGD_MAX_QUEUE", "-1"),
+        ("LLGD_MIN_PRESENCE", "1.5"),
+        ("LLGD_DEFAULT_STEPS", "21"),
+        ("LLGD_MAX_UPLOAD_BYTES", "10"),
+        ("LLGD_LOG_LEVEL", "chatty"),
+        ("LLGD_HYPOTHESES", "0"),
+        ("LLGD_API_KEY", "  "),
+    ],
+)
+def test_a_wrong_value_is_refused_naming_the_variable(monkeypatch, name, value):
+    monkeypatch.setenv(name, value)
+    with pytest.raises(SettingsError) as err:
+        load_settings()
+    message = str(err.value)
+    assert name in message and "\n" not in message
+    if name == "LLGD_API_KEY":
+        assert "(hidden)" in message
+
+
+def run_service(env: dict[str, str]) -> subprocess.CompletedProcess:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("LLGD_")}
+    return subprocess.run([sys.executable, "-m", "service"], env=clean | env, cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_python_m_service_stops_on_a_wrong_setting_with_one_line():
+    proc = run_service({"LLGD_MAX_QUEUE": "lots"})
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "LLGD_MAX_QUEUE='lots'" in lines[0], proc.stderr
+
+
+def test_python_m_service_stops_without_a_bundle_folder(tmp_path):
+    proc = run_service({"LLGD_BUNDLE_DIR": str(tmp_path / "nowhere")})
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "LLGD_BUNDLE_DIR" in lines[0] and "make bundle" in lines[0], proc.stderr
+
+
+def test_unknown_llgd_variables_are_reported(monkeypatch):
+    from service.settings import unknown_variables
+
+    monkeypatch.setenv("LLGD_MAX_CONCURENCY", "4")  # sic
+    monkeypatch.setenv("LLGD_PORT", "8001")
+    assert unknown_variables() == ["LLGD_MAX_CONCURENCY"]
