@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -89,3 +90,34 @@ class TestSeenUnseenSummary:
     def test_an_empty_split_raises(self, seen, unseen):
         with pytest.raises(ValueError):
             seen_unseen_summary(seen, unseen)
+
+
+class TestAuroc:
+    def test_perfect_and_reversed_and_chance(self):
+        from core.metrics import auroc
+
+        assert auroc([0.1, 0.2, 0.8, 0.9], [0, 0, 1, 1]) == 1.0
+        assert auroc([0.9, 0.8, 0.2, 0.1], [0, 0, 1, 1]) == 0.0
+        assert auroc([0.5, 0.5, 0.5, 0.5], [0, 1, 0, 1]) == 0.5  # ties count half
+
+    def test_worked_example(self):
+        from core.metrics import auroc
+
+        # positives 0.35, 0.8 vs negatives 0.1, 0.4: pairs won 1 + 2 of 4
+        assert auroc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == pytest.approx(0.75)
+
+    def test_matches_pairwise_count(self):
+        from core.metrics import auroc
+
+        rng = np.random.default_rng(3)
+        scores = rng.integers(0, 5, 60).astype(float)  # many ties
+        labels = rng.random(60) < 0.4
+        pos, neg = scores[labels], scores[~labels]
+        expected = ((pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()) / (len(pos) * len(neg))
+        assert auroc(scores, labels) == pytest.approx(expected)
+
+    def test_needs_both_classes(self):
+        from core.metrics import auroc
+
+        with pytest.raises(ValueError, match="both classes"):
+            auroc([0.1, 0.2], [1, 1])
