@@ -17,7 +17,7 @@ REGRESSION_DIR ?= models/regression
 BUNDLE_DIR ?= bundles/default
 TRAIN_ARGS ?=
 
-.PHONY: help install test sheet bench-data lock clean model evaluate bundle serve
+.PHONY: help install test sheet bench-data bench-http lock clean model evaluate bundle serve
 
 help:
 	@echo "make serve       install, build the default bundle if needed, and serve it on LLGD_HOST:LLGD_PORT (127.0.0.1:8000)"
@@ -25,6 +25,7 @@ help:
 	@echo "make test        install, then run the whole test suite (what CI runs)"
 	@echo "make sheet       install, then render a contact sheet of the synthetic test set to $(SHEET)"
 	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
+	@echo "make bench-http  p50/p90/p99 over HTTP for a 640x480 JPEG at 1, 3 and 10 steps, with the server's stage times"
 	@echo "make model       train the default model from scratch on 2 CPU cores (<= 90 min) into $(RUN_DIR)"
 	@echo "make evaluate    evaluate $(MODEL_DIR)/model.pt on the fixed test splits into EVAL_JSON=$(EVAL_JSON)"
 	@echo "make bundle      export $(MODEL_DIR)/model.pt as an ONNX model bundle into BUNDLE_DIR=$(BUNDLE_DIR)"
@@ -53,6 +54,9 @@ model: install
 
 evaluate: install
 	$(PY) -m model.evaluate --checkpoint $(MODEL_DIR)/model.pt --regression $(REGRESSION_DIR)/model.pt --json $(EVAL_JSON)
+
+bench-http: install $(BUNDLE_DIR)/manifest.json
+	$(PY) bench/http_latency.py --bundle $(BUNDLE_DIR) --requests 100
 
 bundle: install
 	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR)
