@@ -53,7 +53,8 @@ model: install
 	$(PY) -m model.train --set run_dir=$(RUN_DIR) $(TRAIN_ARGS)
 
 evaluate: install
-	$(PY) -m model.evaluate --checkpoint $(MODEL_DIR)/model.pt --regression $(REGRESSION_DIR)/model.pt --json $(EVAL_JSON)
+	$(PY) -m model.evaluate --checkpoint $(MODEL_DIR)/model.pt --json $(EVAL_JSON) \
+		$(if $(wildcard $(REGRESSION_DIR)/model.pt),--regression $(REGRESSION_DIR)/model.pt)
 
 bench-http: install $(BUNDLE_DIR)/manifest.json
 	$(PY) bench/http_latency.py --bundle $(BUNDLE_DIR) --requests 100
