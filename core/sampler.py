@@ -85,3 +85,9 @@ def default_time_points(steps: int, schedule: NoiseSchedule, low: float = 0.03, 
         return [schedule.T]
     rest = np.geomspace(high * schedule.T, max(low * schedule.T, schedule.eps * 1.5), steps - 1)
     return [schedule.T] + [float(round(t, 3)) for t in rest]
+
+
+def time_points_for(steps: int, stored: dict[int, list[float]], schedule: NoiseSchedule) -> list[float]:
+    """A model's tuned time points for ``steps`` when it stores them, else the untuned
+    ``default_time_points``: one rule for evaluation (torch) and the service (ONNX)."""
+    return list(stored.get(steps) or default_time_points(steps, schedule))

@@ -35,11 +35,15 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    with torch.no_grad():  # scoped: a caller in the same process (the tests) keeps autograd
+        return _export(args, parser, log)
+
+
+def _export(args, parser, log) -> int:
     from model.text import MAX_TOKENS, TextEncoder
     from model.train import load_weights
 
     start = time.perf_counter()
-    torch.set_grad_enabled(False)
     model, time_points, record = load_weights(args.checkpoint)
     if model.objective != "consistency":
         parser.error(f"{args.checkpoint} is a {model.objective} model; only consistency models are served")

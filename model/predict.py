@@ -10,7 +10,7 @@ import torch
 
 from core.encoding import GRASP_VECTOR_SIZE
 from core.grasp import Grasp
-from core.sampler import consistency_sample, default_time_points, ode_sample
+from core.sampler import consistency_sample, ode_sample, time_points_for
 
 from .data.sample import Sample
 from .networks import LLGD
@@ -30,7 +30,7 @@ class Predictor:
         self.batch_size = batch_size
 
     def points(self, steps: int) -> list[float]:
-        return self.time_points.get(steps) or default_time_points(steps, self.model.schedule)
+        return time_points_for(steps, self.time_points, self.model.schedule)
 
     @torch.inference_mode()
     def condition(self, samples: Sequence[Sample], prompts: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-from core.grasp import ANGLE_THRESHOLD_DEG, IOU_THRESHOLD, Grasp, angle_difference, iou
+from core.grasp import Grasp, is_success
 
 
 @dataclass(frozen=True)
@@ -34,8 +34,8 @@ class Ranked:
 
 
 def agree(a: Grasp, b: Grasp) -> bool:
-    """The success criterion between two rectangles (cheap angle test first)."""
-    return angle_difference(a, b) < ANGLE_THRESHOLD_DEG and iou(a, b) > IOU_THRESHOLD
+    """The success criterion between two rectangles."""
+    return is_success(b, [a])
 
 
 def cluster(grasps: Sequence[Grasp]) -> list[list[int]]:

@@ -12,7 +12,7 @@ import numpy as np
 from core.encoding import InputTransform, normalise_images
 from core.grasp import Grasp
 from core.manifest import Manifest, load_manifest
-from core.sampler import consistency_sample, default_time_points, ode_sample
+from core.sampler import consistency_sample, ode_sample, time_points_for
 
 
 @dataclass
@@ -96,10 +96,8 @@ class Bundle:
         return points
 
     def points(self, steps: int) -> list[float]:
-        """The time points ``sample`` uses: the manifest's tuned ones for ``steps`` when it
-        stores them, else ``core.sampler.default_time_points`` (the same rule as
-        ``model.predict.Predictor.points``, so evaluation and service agree)."""
-        return self.manifest.time_points.get(steps) or default_time_points(steps, self.schedule)
+        """The time points ``sample`` uses (``core.sampler.time_points_for``)."""
+        return time_points_for(steps, self.manifest.time_points, self.schedule)
 
     def sample(self, condition: np.ndarray, sampler: str, steps: int, rng: np.random.Generator) -> np.ndarray:
         """(B, G) grasp vectors in the model-input frame, one per row of ``condition``."""
