@@ -26,10 +26,13 @@ class TrainConfig:
     # data: a packed synthetic training set, and a validation set of other seeds
     train_samples: int = 160_000
     train_seed: int = 0
-    val_samples: int = 300
+    val_samples: int = 1000  # also the set the time points are tuned on
     val_seed: int = 7_000_001
     cache_dir: str = "cache"
     data_workers: int = 2
+    # draw samples with probability ∝ frequency(named part)^-part_balance, so that rare parts
+    # (a bottle's cap is named in ~1% of prompts) are seen more often; 0 draws uniformly
+    part_balance: float = 0.3
     # optimisation
     batch_size: int = 64
     lr: float = 1e-3
@@ -54,6 +57,7 @@ class TrainConfig:
     log_every: int = 50
     eval_every_minutes: float = 10.0
     checkpoint_every_minutes: float = 5.0
+    snapshot_minutes: tuple[int, ...] = ()  # also keep tuned weights model-<m>min.pt at these minutes
     tune_steps: tuple[int, ...] = (3, 10)  # step counts whose time points are tuned on validation
 
     def to_dict(self) -> dict[str, Any]:

@@ -35,6 +35,7 @@ from core.schedule import NoiseSchedule
 from . import trainset
 from .config import TrainConfig, load_config
 from .data.synthetic import SyntheticDataset
+from .data.synthetic.prompts import named_part
 from .losses import Batch, objective_losses
 from .networks import LLGD, ModelConfig
 from .pipeline import normalise
@@ -85,6 +86,16 @@ def make_batch(data: trainset.PackedSet, idx: np.ndarray, rng: np.random.Generat
         present=torch.from_numpy(data.present[idx] & (counts > 0)), x0=torch.from_numpy(x0),
         anchor=torch.from_numpy(data.anchors[idx]),
     )
+
+
+def draw_probabilities(data: trainset.PackedSet, balance: float) -> np.ndarray:
+    """Each sample's chance to be drawn: ∝ frequency(its named part)^-balance (whole-object
+    prompts count as one more "part"), so that rarely named parts are not starved."""
+    part_of_prompt = np.array([named_part(p) or "" for p in data.prompts])
+    _, group = np.unique(part_of_prompt[data.prompt_ids], return_inverse=True)
+    freq = np.bincount(group) / len(group)
+    p = freq[group] ** -balance
+    return p / p.sum()
 
 
 def lr_at(cfg: TrainConfig, step: int, progress: float) -> float:
@@ -244,6 +255,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     log(f"training set: {len(data)} samples, {len(data.prompts)} distinct prompts, {folder}")
     val_samples = list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed)) if main_rank else []
 
+    draw_p = draw_probabilities(data, cfg.part_balance)
     model = LLGD(cfg.model, schedule_of(cfg), cfg.objective).to(memory_format=torch.channels_last)
     ema = copy.deepcopy(model).eval().requires_grad_(False)  # evaluated and exported
     target = copy.deepcopy(model).eval().requires_grad_(False)  # θ⁻ of L_consistency
@@ -295,12 +307,26 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
         return bool(flag.item())
 
+    def publish(path: Path, minutes: float) -> None:
+        """Tune the EMA model's time points on validation and save its inference weights."""
+        time_points: dict[int, list[float]] = {1: [cfg.T]}
+        if cfg.objective == "consistency":
+            predictor = Predictor(ema, text)
+            time_points = tune_time_points(predictor, val_samples, cfg.tune_steps, log=log)
+            result = validate(predictor, val_samples, steps_list=(1, 3, 10))
+            log_file.write(json.dumps({"kind": "val", "step": step, "minutes": minutes} | result) + "\n")
+            log_file.flush()
+            log(", ".join(f"{k} {v:.3f}" for k, v in result.items()))
+        hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}"
+        save_weights(path, ema, cfg, time_points, {"steps": step, "train_minutes": minutes, "hardware": hardware})
+
+    snapshots = sorted(m for m in cfg.snapshot_minutes if m * 60 >= elapsed_before)
     model.train()
     while not finished():
         progress = max((time.perf_counter() - start) / budget, step / cfg.max_steps if cfg.max_steps else 0.0)
         for group in optimizer.param_groups:
             group["lr"] = lr_at(cfg, step, progress)
-        batch = make_batch(data, rng.integers(0, len(data), cfg.batch_size), rng)
+        batch = make_batch(data, rng.choice(len(data), cfg.batch_size, p=draw_p), rng)
         losses = net(batch, target)
         loss = total_loss(losses, cfg)
         if not torch.isfinite(loss):
@@ -331,6 +357,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_minutes * 60:
             save_checkpoint()
             last_ckpt = time.perf_counter()
+        if snapshots and time.perf_counter() - start >= snapshots[0] * 60:
+            pause = time.perf_counter()
+            publish(run / f"model-{snapshots.pop(0)}min.pt", (pause - start) / 60)
+            ema.eval(), model.train()
+            start += time.perf_counter() - pause  # a snapshot's tuning is not training time
         if cfg.objective == "consistency" and time.perf_counter() - last_eval >= cfg.eval_every_minutes * 60:
             result = validate(Predictor(ema, text), val_samples)
             ema.eval()
@@ -345,16 +376,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     minutes = (time.perf_counter() - start) / 60
     if main_rank:
         save_checkpoint()
-        time_points: dict[int, list[float]] = {1: [cfg.T]}
-        if cfg.objective == "consistency":
-            predictor = Predictor(ema, text)
-            time_points = tune_time_points(predictor, val_samples, cfg.tune_steps, log=log)
-            result = validate(predictor, val_samples, steps_list=(1, 3, 10))
-            log_file.write(json.dumps({"kind": "val", "step": step, "minutes": minutes} | result) + "\n")
-            log(", ".join(f"{k} {v:.3f}" for k, v in result.items()))
+        publish(run / WEIGHTS, minutes)
         log_file.close()
-        hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}"
-        save_weights(run / WEIGHTS, ema, cfg, time_points, {"steps": step, "train_minutes": minutes, "hardware": hardware})
         save_curves(run / "log.jsonl", run / "curves.png")
         log(f"done: {step} steps in {minutes:.1f} min; weights in {run / WEIGHTS}")
     if distributed:

@@ -113,6 +113,14 @@ def test_part_prompts_carry_the_part_grasps():
     assert {"handle", "body", "neck", "cap", "blade", "head"} <= seen_parts
 
 
+@pytest.mark.parametrize("split", ["train", "test_unseen"])
+def test_named_part_reads_back_the_part_of_every_prompt(split):
+    ds = SyntheticDataset(split, 600)
+    parts = [ds[i].meta["part"] for i in range(len(ds))]
+    assert [prompts.named_part(ds[i].prompt) for i in range(len(ds))] == parts
+    assert sum(p is not None for p in parts) > 50
+
+
 def test_prompts_name_exactly_one_object(samples):
     for items in samples.values():
         for s in items:

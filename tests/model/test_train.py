@@ -18,7 +18,9 @@ from model.config import TrainConfig, apply_overrides
 from model.data.synthetic import SyntheticDataset
 from model.predict import Predictor
 from model.text import TextFeatures
-from model.train import WEIGHTS, ema_update, load_weights, train, tune_time_points
+from model import trainset
+from model.data.synthetic.prompts import named_part
+from model.train import WEIGHTS, draw_probabilities, ema_update, load_weights, train, tune_time_points
 
 TINY = [
     "model.input_size=64", "model.width=8", "model.dim=32", "model.heads=2", "model.fusion_layers=1",
@@ -39,7 +41,7 @@ def _log(run: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("train")
-    return train(tiny_config(tmp, "max_steps=60")).parent
+    return train(tiny_config(tmp, "max_steps=60", "snapshot_minutes=0")).parent
 
 
 def test_losses_fall(trained):
@@ -76,6 +78,25 @@ def test_resume_goes_on_from_the_checkpoint(trained, tmp_path):
     train(cfg, resume=True)
     rows = [r for r in _log(run) if r["kind"] == "train"]
     assert [r["step"] for r in rows] == [65, 70]  # 60 steps were already done
+
+
+def test_snapshot_keeps_tuned_weights_of_that_moment(trained):
+    early, points, record = load_weights(trained / "model-0min.pt")
+    assert record["steps"] == 1 and sorted(points) == [1, 2, 3]
+    final, _, _ = load_weights(trained / WEIGHTS)
+    assert any(not torch.equal(a, b) for a, b in zip(early.state_dict().values(), final.state_dict().values()))
+
+
+def test_rare_parts_are_drawn_more_often(trained):
+    data = trainset.load(next((trained.parent / "cache").iterdir()))
+    parts = np.array([named_part(data.prompts[i]) or "" for i in data.prompt_ids])
+    uniform, balanced = draw_probabilities(data, 0.0), draw_probabilities(data, 0.5)
+    assert np.allclose(uniform, 1 / len(data)) and np.isclose(balanced.sum(), 1)
+    share = {name: balanced[parts == name].sum() for name in set(parts)}
+    freq = {name: np.mean(parts == name) for name in set(parts)}
+    rare, common = min(freq, key=freq.get), max(freq, key=freq.get)
+    assert share[rare] > freq[rare] and share[common] < freq[common]
+    assert np.isclose(share[rare] / share[common], (freq[rare] / freq[common]) ** 0.5)
 
 
 def test_ema_update():

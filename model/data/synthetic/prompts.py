@@ -12,6 +12,7 @@ What ``test_unseen`` holds out (training never shows any of it; see docs/data.md
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -203,6 +204,19 @@ def refer(target: Named, objects: list[Named], vocab: Vocabulary, rng: np.random
 
 def with_part(expression: str, part: str, vocab: Vocabulary, rng: np.random.Generator) -> str:
     return f"{expression} {_pick(rng, vocab.part_phrases).format(vocab.part_noun(part))}"
+
+
+def named_part(prompt: str) -> str | None:
+    """The part a prompt names ("... by its cap?" -> "cap"), seen or unseen words, or None
+    when it names a whole object. The inverse of ``with_part``, for balancing training."""
+    words = re.findall(r"[a-z]+", prompt.lower())
+    text = " ".join(words)
+    for vocab in (SEEN_VOCABULARY, VOCABULARIES["synonym"]):
+        for part in SEEN_PART_NOUNS:
+            noun = vocab.part_noun(part)
+            if any(re.search(rf"\b{phrase.format(noun)}\b", text) for phrase in vocab.part_phrases):
+                return part
+    return None
 
 
 def instruction(expression: str, vocab: Vocabulary, rng: np.random.Generator) -> str:
