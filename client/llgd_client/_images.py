@@ -1,0 +1,93 @@
+"""What ``grasp()`` sends as the image: a file path, encoded bytes, or a numpy array.
+
+Paths and bytes go as they are (the server judges the format by the bytes). A numpy array
+is **RGB** (``(H, W, 3)``; ``(H, W)`` gray and ``(H, W, 4)`` RGBA are taken too), uint8 or
+uint16, as ``PIL`` and ``matplotlib`` give it; an array from ``cv2.imread`` is BGR: turn it
+with ``cv2.cvtColor(img, cv2.COLOR_BGR2RGB)`` first. It is encoded once per call, before
+any retry: PNG (lossless) by default, or JPEG at the client's ``jpeg_quality``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Union
+
+# A path, the bytes of an image file, or a numpy array (typed loosely: numpy is optional).
+ImageInput = Union[str, "os.PathLike[str]", bytes, bytearray, memoryview, Any]
+
+# PNG compression level for arrays: 1 is several times faster than OpenCV's default 3 at a
+# slightly larger upload; on a LAN the encode time matters more than the bytes.
+PNG_COMPRESSION = 1
+DRAW_EXTRA_HINT = "install the draw extra: pip install 'llgd-client[draw]'"
+
+
+def encode_image(image: ImageInput, jpeg_quality: int | None = None) -> tuple[str, bytes, str]:
+    """-> (file name, bytes, media type) for the multipart ``image`` part."""
+    if isinstance(image, (str, os.PathLike)):
+        path = Path(image)
+        if not path.is_file():
+            raise FileNotFoundError(f"no image file at {str(path)!r}")
+        return path.name, path.read_bytes(), "application/octet-stream"
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+        if not data:
+            raise ValueError("the image bytes are empty")
+        return "image", data, "application/octet-stream"
+    if type(image).__module__ == "numpy" and hasattr(image, "shape"):
+        return encode_array(image, jpeg_quality)
+    raise TypeError(f"image must be a path, bytes or a numpy array, not {type(image).__name__}")
+
+
+def encode_array(array: Any, jpeg_quality: int | None = None) -> tuple[str, bytes, str]:
+    try:
+        import cv2
+        import numpy as np
+    except ImportError:
+        raise ImportError(f"sending a numpy array needs numpy and OpenCV: {DRAW_EXTRA_HINT}") from None
+    a = np.asarray(array)
+    if a.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"the array must be uint8 or uint16, not {a.dtype} (scale floats to 0-255 and cast)")
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim == 2:
+        bgr = a
+    elif a.ndim == 3 and a.shape[2] == 3:
+        bgr = a[:, :, ::-1]  # OpenCV encodes BGR: RGB in, the same colours in the file
+    elif a.ndim == 3 and a.shape[2] == 4:
+        bgr = a[:, :, [2, 1, 0, 3]]
+    else:
+        raise ValueError(f"the array must be (H, W), (H, W, 3) RGB or (H, W, 4) RGBA; got shape {a.shape}")
+    if jpeg_quality is None:
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+        name, media = "image.png", "image/png"
+    else:
+        if a.dtype != np.uint8 or (a.ndim == 3 and a.shape[2] == 4):
+            raise ValueError("JPEG takes 8-bit gray or RGB arrays; leave jpeg_quality unset to send PNG")
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(bgr), [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        name, media = "image.jpg", "image/jpeg"
+    if not ok:
+        raise ValueError(f"OpenCV could not encode an array of shape {a.shape}")
+    return name, buf.tobytes(), media
+
+
+def decode_rgb(image: ImageInput) -> Any:
+    """A path, bytes or array -> an RGB uint8 array, decoded as the server decodes it
+    (``cv2.IMREAD_COLOR``: EXIF orientation applied), so drawn pixels line up."""
+    import cv2
+    import numpy as np
+
+    if type(image).__module__ == "numpy" and hasattr(image, "shape"):
+        a = np.asarray(image)
+        if a.dtype == np.uint16:
+            a = (a >> 8).astype(np.uint8)
+        if a.ndim == 2:
+            return np.repeat(a[:, :, None], 3, axis=2)
+        if a.ndim == 3 and a.shape[2] in (3, 4):
+            return np.ascontiguousarray(a[:, :, :3])
+        raise ValueError(f"the array must be (H, W), (H, W, 3) RGB or (H, W, 4) RGBA; got shape {a.shape}")
+    _, data, _ = encode_image(image)
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError("OpenCV could not decode the image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
