@@ -189,3 +189,124 @@ def is_success(
         angle_difference(pred, gt) < angle_threshold and iou(pred, gt) > iou_threshold
         for gt in ground_truths
     )
+
+
+# --- the same metric on arrays ------------------------------------------------------------
+# For many pairs at once (the service compares every pair of K hypotheses): the same
+# definitions, vectorised with numpy. The intersection is the convex polygon whose vertices
+# are the corners of each rectangle inside the other and the crossings of their edges;
+# sorted by angle around their mean, its area is exact up to float rounding (tests check it
+# against the scalar ``iou`` and ``is_success`` on many random pairs).
+
+_INSIDE_TOLERANCE = 1e-9  # pixels: a corner on the other's border counts as inside
+
+
+def as_array(grasps: Sequence[Grasp]) -> np.ndarray:
+    """(N, 5) float64 rows ``x, y, width, height, angle`` of ``grasps``."""
+    return np.array([(g.x, g.y, g.width, g.height, g.angle) for g in grasps], dtype=np.float64).reshape(-1, 5)
+
+
+def corners_array(rects: np.ndarray) -> np.ndarray:
+    """(N, 4, 2) corners of (N, 5) rectangles, in ``Grasp.corners``' order."""
+    x, y, w, h, a = (rects[:, i] for i in range(5))
+    r = np.radians(a)
+    cos, sin = np.cos(r), np.sin(r)
+    hu = 0.5 * w[:, None] * np.stack([cos, -sin], 1)  # (N, 2) half opening along u
+    hv = 0.5 * h[:, None] * np.stack([sin, cos], 1)  # (N, 2) half jaw along v
+    c = np.stack([x, y], 1)
+    return np.stack([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv], 1)
+
+
+def _inside(points: np.ndarray, rects: np.ndarray) -> np.ndarray:
+    """(N, P) whether each of the (N, P, 2) points lies in its row's rectangle (N, 5)."""
+    r = np.radians(rects[:, 4])
+    u = np.stack([np.cos(r), -np.sin(r)], 1)[:, None, :]
+    v = np.stack([np.sin(r), np.cos(r)], 1)[:, None, :]
+    d = points - rects[:, None, :2]
+    return ((np.abs((d * u).sum(-1)) <= 0.5 * rects[:, 2:3] + _INSIDE_TOLERANCE)
+            & (np.abs((d * v).sum(-1)) <= 0.5 * rects[:, 3:4] + _INSIDE_TOLERANCE))
+
+
+def intersection_area_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) exact intersection areas of the paired rows of (N, 5) rectangles ``a`` and ``b``.
+
+    Worked in each ``b``'s own frame, where it is the box |x| <= w/2, |y| <= h/2: each edge
+    of ``a`` is clipped to the box (Liang-Barsky), its clipped ends being the corners of
+    ``a`` inside ``b`` and the edge crossings; with the corners of ``b`` inside ``a`` they
+    are the vertices of the intersection, a convex polygon, summed by the shoelace formula
+    in angular order around their mean. Repeated vertices add no area."""
+    n = len(a)
+    if n == 0:
+        return np.zeros(0)
+    r = np.radians(b[:, 4])
+    cos, sin = np.cos(r)[:, None], np.sin(r)[:, None]
+    d = corners_array(a) - b[:, None, :2]  # (N, 4, 2) a's corners from b's centre
+    # b's frame: x along u = (cos, -sin), y along v = (sin, cos)
+    p = np.stack([d[..., 0] * cos - d[..., 1] * sin, d[..., 0] * sin + d[..., 1] * cos], -1)
+    half = 0.5 * b[:, None, 2:4]  # (N, 1, 2) half width, half height of b
+    e = np.roll(p, -1, axis=1) - p  # (N, 4, 2) edges of a, corner k to corner k+1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo, hi = (-half - p) / e, (half - p) / e  # where each edge meets each slab's two lines
+    flat = e == 0.0  # an edge parallel to a slab: all in it, or none
+    within = np.abs(p) <= half + _INSIDE_TOLERANCE
+    enter = np.where(flat, np.where(within, -np.inf, np.inf), np.minimum(lo, hi))
+    leave = np.where(flat, np.where(within, np.inf, -np.inf), np.maximum(lo, hi))
+    t0 = np.maximum(enter.max(-1), 0.0)  # (N, 4)
+    t1 = np.minimum(leave.min(-1), 1.0)
+    clipped = t0 <= t1
+    t0, t1 = np.where(clipped, t0, 0.0), np.where(clipped, t1, 0.0)  # finite everywhere
+    ends = np.concatenate([p + t0[..., None] * e, p + t1[..., None] * e], 1)  # (N, 8, 2)
+    box = half * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])  # (N, 4, 2): b's corners
+    points = np.concatenate([ends, box], 1)  # (N, 12, 2)
+    valid = np.concatenate([clipped, clipped, _inside(corners_array(b), a)], 1)
+    count = valid.sum(1)
+    centre = (points * valid[..., None]).sum(1) / np.maximum(count, 1)[:, None]
+    q = points - centre[:, None, :]
+    order = np.argsort(np.where(valid, np.arctan2(q[..., 1], q[..., 0]), np.inf), axis=1)
+    rows = np.arange(n)[:, None]
+    ring, kept = q[rows, order], valid[rows, order]
+    ring = np.where(kept[..., None], ring, ring[:, :1, :])  # unused slots (sorted last) repeat the first vertex
+    nxt = np.roll(ring, -1, axis=1)
+    area = 0.5 * np.abs((ring[..., 0] * nxt[..., 1] - ring[..., 1] * nxt[..., 0]).sum(1))
+    empty = (count < 3) | (a[:, 2] * a[:, 3] == 0.0) | (b[:, 2] * b[:, 3] == 0.0)
+    return np.where(empty, 0.0, area)
+
+
+def iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) IoU of the paired rows of (N, 5) rectangles: ``iou`` on arrays."""
+    inter = intersection_area_pairs(a, b)
+    union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter
+    return np.where(union > 0.0, np.clip(inter / np.where(union > 0.0, union, 1.0), 0.0, 1.0), 0.0)
+
+
+def angle_difference_array(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``angle_difference`` of angle arrays (degrees, broadcast), in [0, 90]."""
+    d = np.abs(a - b) % 180.0
+    return np.minimum(d, 180.0 - d)
+
+
+def success_pairs(
+    preds: np.ndarray,
+    ground_truths: np.ndarray,
+    iou_threshold: float = IOU_THRESHOLD,
+    angle_threshold: float = ANGLE_THRESHOLD_DEG,
+) -> np.ndarray:
+    """(N,) bool: entry i is ``is_success(preds[i], [ground_truths[i]])`` for paired (N, 5)
+    rectangle arrays (``as_array``). The IoU is computed only for the pairs that pass the
+    angle test and whose circumscribed circles meet (the others cannot succeed)."""
+    preds = np.asarray(preds, np.float64).reshape(-1, 5)
+    ground_truths = np.asarray(ground_truths, np.float64).reshape(-1, 5)
+    out = angle_difference_array(preds[:, 4], ground_truths[:, 4]) < angle_threshold
+    reach = 0.5 * (np.hypot(preds[:, 2], preds[:, 3]) + np.hypot(ground_truths[:, 2], ground_truths[:, 3]))
+    out &= np.hypot(preds[:, 0] - ground_truths[:, 0], preds[:, 1] - ground_truths[:, 1]) < reach
+    (close,) = np.nonzero(out)
+    out[close] = iou_pairs(preds[close], ground_truths[close]) > iou_threshold
+    return out
+
+
+def success_matrix(preds: np.ndarray, ground_truths: np.ndarray, **thresholds: float) -> np.ndarray:
+    """(N, M) bool: entry (i, j) is ``is_success(preds[i], [ground_truths[j]])``."""
+    preds = np.asarray(preds, np.float64).reshape(-1, 5)
+    ground_truths = np.asarray(ground_truths, np.float64).reshape(-1, 5)
+    i, j = np.divmod(np.arange(len(preds) * len(ground_truths)), len(ground_truths))
+    return success_pairs(preds[i], ground_truths[j], **thresholds).reshape(len(preds), len(ground_truths))

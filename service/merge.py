@@ -14,8 +14,13 @@ The rule (also in docs/service.md):
    best ``num_grasps`` are returned: fewer when there are fewer clusters.
 
 Comparing against the first member (not every member) keeps a cluster from drifting by
-chaining and makes the cost O(K x clusters) IoUs; with the sampling order fixed by the
-seed, the result is deterministic.
+chaining; with the sampling order fixed by the seed, the result is deterministic.
+
+The agreement of every pair of hypotheses is tested at once, in numpy
+(``core.grasp.success_pairs``, the vectorised ``is_success``, checked against it), into a
+K x K matrix; clustering and medoids then only read it. Agreement is symmetric (IoU and
+angle difference are), so each pair is tested once, as ``is_success(later, [earlier])``:
+the direction the cluster rule asks.
 """
 
 from __future__ import annotations
@@ -23,7 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-from core.grasp import Grasp, is_success
+import numpy as np
+
+from core.grasp import Grasp, as_array, is_success, success_pairs
 
 
 @dataclass(frozen=True)
@@ -34,16 +41,27 @@ class Ranked:
 
 
 def agree(a: Grasp, b: Grasp) -> bool:
-    """The success criterion between two rectangles."""
+    """The success criterion between two rectangles (the scalar form of what merge tests)."""
     return is_success(b, [a])
 
 
-def cluster(grasps: Sequence[Grasp]) -> list[list[int]]:
-    """Indices of ``grasps`` grouped greedily by agreement with each cluster's first member."""
+def agreement(rects: np.ndarray) -> np.ndarray:
+    """(K, K) bool: whether rectangles i and j (rows of (K, 5) ``rects``) agree; the
+    diagonal is False (a rectangle casts no vote for itself)."""
+    k = len(rects)
+    i, j = np.triu_indices(k, 1)
+    out = np.zeros((k, k), bool)
+    out[i, j] = success_pairs(rects[j], rects[i])  # agree(rects[i], rects[j]) for i < j
+    return out | out.T
+
+
+def _cluster(agrees: np.ndarray) -> list[list[int]]:
+    """Greedy clusters from the agreement matrix, in sampling order."""
+    rows = agrees.tolist()  # plain lists: K x clusters lookups are faster in Python than numpy calls
     clusters: list[list[int]] = []
-    for i, g in enumerate(grasps):
+    for i in range(len(rows)):
         for c in clusters:
-            if agree(grasps[c[0]], g):
+            if rows[c[0]][i]:
                 c.append(i)
                 break
         else:
@@ -51,16 +69,22 @@ def cluster(grasps: Sequence[Grasp]) -> list[list[int]]:
     return clusters
 
 
-def representative(grasps: Sequence[Grasp], members: list[int]) -> int:
+def _representative(agrees: np.ndarray, members: list[int]) -> int:
     """The member agreeing with the most others (earliest on a tie)."""
     if len(members) <= 2:
         return members[0]  # with two, both agree with the other one
-    best, best_votes = members[0], -1
-    for i in members:
-        votes = sum(1 for j in members if j != i and agree(grasps[i], grasps[j]))
-        if votes > best_votes:
-            best, best_votes = i, votes
-    return best
+    votes = agrees[np.ix_(members, members)].sum(1)
+    return members[int(np.argmax(votes))]  # argmax: the first of the tied, in member order
+
+
+def cluster(grasps: Sequence[Grasp]) -> list[list[int]]:
+    """Indices of ``grasps`` grouped greedily by agreement with each cluster's first member."""
+    return _cluster(agreement(as_array(grasps)))
+
+
+def representative(grasps: Sequence[Grasp], members: list[int]) -> int:
+    """The member of ``members`` agreeing with the most others (earliest on a tie)."""
+    return _representative(agreement(as_array(grasps)), list(members))
 
 
 def merge(grasps: Sequence[Grasp], num_grasps: int) -> list[Ranked]:
@@ -68,6 +92,7 @@ def merge(grasps: Sequence[Grasp], num_grasps: int) -> list[Ranked]:
     k = len(grasps)
     if k == 0 or num_grasps < 1:
         return []
-    clusters = cluster(grasps)
+    agrees = agreement(as_array(grasps))
+    clusters = _cluster(agrees)
     clusters.sort(key=len, reverse=True)  # stable: earlier-formed first on a tie
-    return [Ranked(grasps[representative(grasps, c)], len(c) / k, len(c)) for c in clusters[:num_grasps]]
+    return [Ranked(grasps[_representative(agrees, c)], len(c) / k, len(c)) for c in clusters[:num_grasps]]

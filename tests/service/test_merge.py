@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from core.grasp import Grasp
+import numpy as np
+
+from core.grasp import Grasp, is_success
 from service.merge import agree, cluster, merge, representative
 
 
@@ -52,3 +54,35 @@ def test_the_representative_agrees_with_the_most_members():
 def test_the_rule_is_deterministic():
     grasps = [g(10 + 3 * i, angle=7 * i) for i in range(16)]
     assert merge(grasps, 16) == merge(list(grasps), 16)
+
+
+def reference_merge(grasps, num_grasps):
+    """The documented rule written out with the scalar criterion, pair by pair."""
+    clusters: list[list[int]] = []
+    for i, x in enumerate(grasps):
+        for c in clusters:
+            if is_success(x, [grasps[c[0]]]):
+                c.append(i)
+                break
+        else:
+            clusters.append([i])
+    clusters.sort(key=len, reverse=True)
+    out = []
+    for c in clusters[:num_grasps]:
+        votes = [sum(1 for j in c if j != i and is_success(grasps[j], [grasps[i]])) for i in c]
+        out.append((grasps[c[votes.index(max(votes))]], len(c) / len(grasps), len(c)))
+    return out
+
+
+def test_the_vectorised_merge_equals_the_rule_on_random_hypotheses():
+    rng = np.random.default_rng(0)
+    sizes = []
+    for _ in range(150):
+        k, spread = int(rng.integers(1, 40)), rng.uniform(1, 30)
+        grasps = [Grasp(100 + rng.normal() * spread, 100 + rng.normal() * spread, rng.uniform(10, 30),
+                        rng.uniform(5, 12), rng.normal() * spread) for _ in range(k)]
+        n = int(rng.integers(1, 8))
+        got = [(r.grasp, r.score, r.members) for r in merge(grasps, n)]
+        assert got == reference_merge(grasps, n)
+        sizes.append(len(got))
+    assert min(sizes) == 1 and max(sizes) > 3  # both one big cluster and many small ones occurred
