@@ -1,8 +1,9 @@
 """The model bundle's manifest: the one schema that export writes and the service reads.
 
 A bundle is a folder with ``manifest.json`` and the files it lists (ONNX graphs, the
-tokenizer), each with its sha256. ``load_manifest`` refuses a bundle from a newer format,
-a file that is missing, or one whose bytes do not match their hash, naming the file.
+tokenizer), each with its sha256. ``load_manifest`` refuses a bundle from a newer or an
+older format, a file that is missing, or one whose bytes do not match their hash, naming
+the file.
 """
 
 from __future__ import annotations
@@ -17,7 +18,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from .encoding import GRASP_VECTOR_SIZE, GraspEncoding
 from .schedule import NoiseSchedule
 
-FORMAT_VERSION = 1
+# 2: the text encoder is its own graph (``text``: tokens -> token features) and ``encoder``
+#    takes those features, so a service can cache them per prompt; 1 had one encoder graph
+#    from tokens. Older formats are refused with the command that rebuilds the bundle.
+FORMAT_VERSION = 2
+OLDEST_FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 
 
@@ -83,7 +88,7 @@ class Manifest(_Strict):
     schedule: Schedule
     time_points: dict[int, list[float]]  # step count -> network-call times, T first
     opset: int
-    graphs: dict[str, Graph]  # "encoder", "consistency", "score"
+    graphs: dict[str, Graph]  # "text" (format >= 2), "encoder", "consistency", "score"
     condition_size: int
     files: dict[str, str]  # file name -> sha256
     training: dict[str, Any] = {}
@@ -134,6 +139,11 @@ def load_manifest(folder: str | Path, verify: bool = True) -> Manifest:
         raise BundleError(
             f"{path} is bundle format {version}, newer than this software reads ({FORMAT_VERSION}); "
             "upgrade llgd or export the bundle with this version"
+        )
+    if version < OLDEST_FORMAT_VERSION:
+        raise BundleError(
+            f"{path} is bundle format {version}, older than this software reads ({OLDEST_FORMAT_VERSION}-{FORMAT_VERSION}); "
+            "export it again: make bundle (or python -m export --checkpoint ... --out ...)"
         )
     try:
         manifest = Manifest.model_validate(raw)

@@ -1,8 +1,11 @@
 """Checkpoint -> model bundle: the ONNX graphs, the tokenizer and the manifest.
 
-- ``encoder.onnx``: ``image`` (B,3,S,S) float32 normalised, ``input_ids`` and
-  ``attention_mask`` (B,L) int64 -> ``condition`` (B,D) and ``presence`` (B,) probability;
-  the frozen text encoder, the image encoder and the fusion in one graph.
+- ``text.onnx``: ``input_ids`` and ``attention_mask`` (B,L) int64 -> ``text_features``
+  (B,L,384) float32: the frozen MiniLM text encoder alone, so the service can cache its
+  output per prompt (it never changes for a prompt).
+- ``encoder.onnx``: ``image`` (B,3,S,S) float32 normalised, ``text_features`` (B,L,384)
+  and ``attention_mask`` (B,L) int64 -> ``condition`` (B,D) and ``presence`` (B,)
+  probability: the image encoder and the fusion.
 - ``consistency.onnx``: ``x_t`` (B,G), ``t`` (B,) float32, ``condition`` (B,D) -> ``x0`` (B,G).
 - ``score.onnx``: the same inputs -> ``score`` (B,G), for the teacher ODE sampler.
 """
@@ -26,21 +29,20 @@ NAME = "llgd-synthetic"
 
 
 class EncoderGraph(nn.Module):
-    """(image, tokens) -> (condition, presence probability): the text encoder runs inside."""
+    """(image, MiniLM token features, mask) -> (condition, presence probability)."""
 
-    def __init__(self, text: TextEncoder, model: LLGD) -> None:
+    def __init__(self, model: LLGD) -> None:
         super().__init__()
-        self.text = text
         self.encoder = model.encoder
 
-    def forward(self, image, input_ids, attention_mask):
-        feats = self.text(input_ids, attention_mask)
-        y, presence, _ = self.encoder(image, feats, attention_mask)
+    def forward(self, image, text_features, attention_mask):
+        y, presence, _ = self.encoder(image, text_features, attention_mask)
         return y, torch.sigmoid(presence)
 
 
 GRAPHS = {
-    "encoder": Graph(file="encoder.onnx", inputs=["image", "input_ids", "attention_mask"], outputs=["condition", "presence"]),
+    "text": Graph(file="text.onnx", inputs=["input_ids", "attention_mask"], outputs=["text_features"]),
+    "encoder": Graph(file="encoder.onnx", inputs=["image", "text_features", "attention_mask"], outputs=["condition", "presence"]),
     "consistency": Graph(file="consistency.onnx", inputs=["x_t", "t", "condition"], outputs=["x0"]),
     "score": Graph(file="score.onnx", inputs=["x_t", "t", "condition"], outputs=["score"]),
 }
@@ -67,14 +69,16 @@ def write_tokenizer(out: Path, max_tokens: int) -> None:
 
 
 def export_graphs(model: LLGD, text: TextEncoder, out: Path) -> None:
-    """Write the three ONNX graphs of ``model`` into ``out``."""
+    """Write the four ONNX graphs of ``model`` (and the text encoder) into ``out``."""
     model.eval()
     size, d = model.cfg.input_size, model.encoder.condition_size
     image = torch.zeros(2, 3, size, size)
     ids = torch.tensor([[101, 10616, 1996, 14757, 102, 0], [101, 10616, 1996, 2417, 14757, 102]])
     mask = (ids != 0).long()
-    _export(EncoderGraph(text, model), (image, ids, mask), GRAPHS["encoder"], out, {
-        "image": {0: "batch"}, "input_ids": {0: "batch", 1: "tokens"}, "attention_mask": {0: "batch", 1: "tokens"},
+    tokens = {0: "batch", 1: "tokens"}
+    _export(text, (ids, mask), GRAPHS["text"], out, {"input_ids": tokens, "attention_mask": tokens, "text_features": tokens})
+    _export(EncoderGraph(model), (image, text(ids, mask), mask), GRAPHS["encoder"], out, {
+        "image": {0: "batch"}, "text_features": tokens, "attention_mask": tokens,
         "condition": {0: "batch"}, "presence": {0: "batch"},
     })
     x, t, y = torch.zeros(3, 6), torch.full((3,), 500.0), torch.zeros(3, d)

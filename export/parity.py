@@ -49,7 +49,7 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
     report: dict = {"tolerance": TOLERANCE}
 
     # Random inputs, at batch sizes 1, 3 and 64.
-    diffs = {"condition": 0.0, "presence": 0.0, "x0": 0.0, "score": 0.0}
+    diffs = {"text_features": 0.0, "condition": 0.0, "presence": 0.0, "x0": 0.0, "score": 0.0}
     for b in (1, 3, 64):
         image = rng.standard_normal((b, 3, size, size)).astype(np.float32)
         ids = np.concatenate([np.full((b, 1), 101), rng.integers(1000, 29000, (b, 10)), np.full((b, 1), 102)], 1)
@@ -58,7 +58,8 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
         with torch.no_grad():
             feats = text(torch.from_numpy(ids), torch.from_numpy(mask))
             y, p, _ = model.encoder(torch.from_numpy(image), feats, torch.from_numpy(mask))
-        cond, pres = bundle.encoder.run(None, {"image": image, "input_ids": ids, "attention_mask": mask})
+        cond, pres = bundle.run_encoder(image, ids, mask)  # text.onnx, then encoder.onnx
+        diffs["text_features"] = max(diffs["text_features"], _max_diff(bundle.text_features(ids, mask), feats))
         diffs["condition"] = max(diffs["condition"], _max_diff(cond, y))
         diffs["presence"] = max(diffs["presence"], _max_diff(pres, torch.sigmoid(p)))
         x = rng.standard_normal((b, 6)).astype(np.float32)
@@ -97,7 +98,7 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
                              "success_onnx": float(np.mean(flags_ort)), "success_torch": float(np.mean(flags_torch))}
     report["real"] = real
     report["decisions"] = agree
-    checks = [diffs["condition"], diffs["presence"], diffs["x0"], real["condition"], real["presence"]] + [real[f"x0_{s}_steps"] for s in PARITY_STEPS]
+    checks = [diffs["text_features"], diffs["condition"], diffs["presence"], diffs["x0"], real["condition"], real["presence"]] + [real[f"x0_{s}_steps"] for s in PARITY_STEPS]
     report["passed"] = bool(max(checks) <= TOLERANCE and diffs["score_relative"] <= TOLERANCE
                             and all(a["same"] == a["n"] for a in agree.values()))
     log(f"parity: random {diffs}; real {real}; decisions {agree}; passed {report['passed']}")
@@ -114,21 +115,30 @@ def encoder_latency_ms(bundle: Bundle, samples, repeats: int = 30) -> float:
     return float(np.median(times))
 
 
-def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
-    """An int8 copy of the bundle (ONNX Runtime dynamic quantization of encoder.onnx), with
-    its latency and success next to float32's; ``kept`` when success drops by at most 1 point
-    and the encoder is faster."""
+def quantize_graphs(folder: Path, out: Path) -> list[str]:
+    """Dynamic int8 quantization of the encoder graphs of ``folder`` into ``out`` (a copy of
+    it): the names of the files replaced. MatMul/Gemm only: the text encoder's weights are
+    most of the bytes, and ONNX Runtime's dynamically quantized convolutions (ConvInteger)
+    run slower than float32 ones here."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    manifest = load_manifest(folder, verify=False)
+    names = [manifest.graphs[g].file for g in ("text", "encoder") if g in manifest.graphs]
+    for name in names:
+        quantize_dynamic(str(folder / name), str(out / name), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+    return names
+
+
+def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
+    """An int8 copy of the bundle (ONNX Runtime dynamic quantization of text.onnx and
+    encoder.onnx), with its latency and success next to float32's; ``kept`` when success
+    drops by at most 1 point and the encoder is faster."""
     if out.exists():
         shutil.rmtree(out)
     shutil.copytree(folder, out)
-    # MatMul/Gemm only: the text encoder's weights are most of the bytes, and ONNX Runtime's
-    # dynamically quantized convolutions (ConvInteger) run slower than float32 ones here.
-    quantize_dynamic(str(folder / "encoder.onnx"), str(out / "encoder.onnx"), weight_type=QuantType.QInt8,
-                     op_types_to_quantize=["MatMul", "Gemm"])
+    graphs = quantize_graphs(folder, out)
     manifest = load_manifest(folder)
-    files = dict(manifest.files) | {"encoder.onnx": sha256_of(out / "encoder.onnx")}
+    files = dict(manifest.files) | {name: sha256_of(out / name) for name in graphs}
     write_manifest(out, manifest.model_copy(update={"files": files, "version": manifest.version + "-int8"}))
     samples = evaluation_samples(count)
     report: dict = {}

@@ -75,7 +75,7 @@ class Service:
             cv2.setNumThreads(s.onnx_threads)  # OpenCV's resize pool shares the cores too
             bundle = self.preloaded or Bundle(s.bundle_dir, threads=s.onnx_threads)
             self.manifest = bundle.manifest
-            engine = Engine(bundle, s.hypotheses, s.min_presence, s.max_pixels)
+            engine = Engine(bundle, s.hypotheses, s.min_presence, s.max_pixels, s.text_cache_size)
             self.phase = "warming up"
             start = time.perf_counter()
             engine.warm_up(s.default_steps)

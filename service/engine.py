@@ -5,7 +5,9 @@ loop. The stages are those of DESIGN.md's "One request, as data":
 
     decode      bytes -> RGB image (size limits, see imaging)
     preprocess  letterbox/resize + normalise as the manifest says; tokenize the prompt
-    encode      encoder.onnx once -> condition (1, D) and presence
+    encode      text.onnx -> token features, or the text cache's copy for a prompt seen
+                before (the text encoder is frozen); then encoder.onnx once -> condition
+                (1, D) and presence
     denoise     K = LLGD_HYPOTHESES noise draws in ONE batch: the condition repeated K
                 times, Algorithm 1 (or the teacher ODE) -> (K, 6) vectors -> rectangles in
                 the original image -> merged and ranked (see merge)
@@ -26,6 +28,7 @@ from core.grasp import Grasp
 from . import imaging
 from .merge import Ranked, merge
 from .runtime import Bundle
+from .text_cache import TextCache
 
 
 @dataclass
@@ -36,6 +39,7 @@ class Answer:
     image_size: tuple[int, int]  # (W, H) of the decoded image: the grasps' frame
     truncated: bool
     timings_ms: dict[str, float] = field(default_factory=dict)
+    text_cached: bool = False  # the prompt's text features came from the cache
 
 
 def inside(g: Grasp, width: int, height: int) -> Grasp:
@@ -47,11 +51,17 @@ def inside(g: Grasp, width: int, height: int) -> Grasp:
 
 
 class Engine:
-    def __init__(self, bundle: Bundle, hypotheses: int, min_presence: float, max_pixels: int) -> None:
+    def __init__(self, bundle: Bundle, hypotheses: int, min_presence: float, max_pixels: int, text_cache_size: int = 1024) -> None:
         self.bundle = bundle
         self.hypotheses = hypotheses
         self.min_presence = min_presence
         self.max_pixels = max_pixels
+        self.texts = TextCache(bundle.text_features, text_cache_size)  # the frozen text encoder's outputs
+
+    def condition(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(condition (1, D), presence (1,), whether the text features were cached)."""
+        features, cached = self.texts.features(ids, mask)
+        return (*self.bundle.run_condition(images, features, mask), cached)
 
     def run(self, data: bytes, prompt: str, steps: int, num_grasps: int, seed: int, sampler: str) -> Answer:
         b, clock = self.bundle, time.perf_counter
@@ -67,7 +77,7 @@ class Engine:
         ms["preprocess"] = (clock() - t) * 1e3
 
         t = clock()
-        condition, presence = b.run_encoder(images, ids, mask)  # (1, D), (1,)
+        condition, presence, cached = self.condition(images, ids, mask)  # (1, D), (1,)
         if not (np.isfinite(presence).all() and np.isfinite(condition).all()):
             raise RuntimeError("the encoder returned non-finite values")  # a model fault: a 500, logged
         p = float(np.clip(presence.reshape(-1)[0], 0.0, 1.0))
@@ -79,7 +89,7 @@ class Engine:
         if found:
             ranked = merge(self.hypotheses_in_image(condition, sampler, steps, seed, (w, h)), num_grasps)
         ms["denoise"] = (clock() - t) * 1e3
-        return Answer(p, found, ranked, (w, h), truncated[0], ms)
+        return Answer(p, found, ranked, (w, h), truncated[0], ms, cached)
 
     def hypotheses_in_image(self, condition: np.ndarray, sampler: str, steps: int, seed: int,
                             image_size: tuple[int, int]) -> list[Grasp]:

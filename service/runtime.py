@@ -24,9 +24,14 @@ class Encoded:
 
 class Bundle:
     """A verified model bundle, ready to run. ``threads`` sets ONNX Runtime's intra-op
-    threads for each session (0: ONNX Runtime's default)."""
+    threads for each session (0: ONNX Runtime's default); ``spinning`` lets its threads
+    busy-wait for work between runs (off by default: it burns the cores that concurrent
+    requests need, for microseconds saved per run).
 
-    def __init__(self, folder: str | Path, threads: int = 0) -> None:
+    The text encoder is a graph of its own (``text_features``), so the service can cache
+    its output per prompt; ``run_condition`` takes those features, ``run_encoder`` both."""
+
+    def __init__(self, folder: str | Path, threads: int = 0, spinning: bool = False) -> None:
         import onnxruntime as ort
         from tokenizers import Tokenizer
 
@@ -38,11 +43,12 @@ class Bundle:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
 
         def session(name: str):
             return ort.InferenceSession(str(self.folder / m.graphs[name].file), options, providers=["CPUExecutionProvider"])
 
+        self.text = session("text")
         self.encoder, self.consistency, self.score = session("encoder"), session("consistency"), session("score")
         self.tokenizer = Tokenizer.from_file(str(self.folder / m.text.tokenizer))
         self.tokenizer.enable_truncation(m.text.max_tokens)
@@ -77,11 +83,19 @@ class Bundle:
         condition, presence = self.run_encoder(self.model_images(images), ids, mask)
         return Encoded(condition, presence, truncated)
 
+    def text_features(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """(B, L, 384) token features of the frozen text encoder."""
+        return self.text.run(None, {"input_ids": ids, "attention_mask": mask})[0]
+
+    def run_condition(self, images: np.ndarray, features: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(condition (B, D), presence (B,)) from images and text features."""
+        condition, presence = self.encoder.run(None, {"image": images, "text_features": features, "attention_mask": mask})
+        return condition, presence
+
     def run_encoder(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(condition (B, D), presence (B,)) from model-ready arrays (``model_images``,
         ``tokens``): ``encode`` in parts, so the service can time each one."""
-        condition, presence = self.encoder.run(None, {"image": images, "input_ids": ids, "attention_mask": mask})
-        return condition, presence
+        return self.run_condition(images, self.text_features(ids, mask), mask)
 
     def f(self, x_t: np.ndarray, t: np.ndarray, condition: np.ndarray) -> np.ndarray:
         return self.consistency.run(None, {"x_t": x_t, "t": t, "condition": condition})[0]

@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     max_queue: int = Field(16, ge=0, le=100_000)  # requests waiting for a computing slot
     api_key: SecretStr | None = None
     hypotheses: int = Field(16, ge=1, le=1024)  # noise draws per request, denoised in one batch
+    # Prompts whose text-encoder output is kept (LRU); 0 = off. An entry is 1.5 KB per token
+    # (at most 40 tokens: 61 KB), so 1024 entries stay under 63 MB.
+    text_cache_size: int = Field(1024, ge=0, le=1_000_000)
     # Presence is a calibrated probability from the encoder's head; 0.5 is the decision
     # threshold it was trained with (binary cross-entropy), so it is the default here.
     min_presence: float = Field(0.5, ge=0.0, le=1.0)

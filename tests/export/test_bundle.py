@@ -40,10 +40,11 @@ def bundle_dir(tmp_path_factory) -> Path:
 
 def test_bundle_holds_the_contract(bundle_dir):
     names = {p.name for p in bundle_dir.iterdir()}
-    assert names == {"encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json", "manifest.json"}
+    assert names == {"text.onnx", "encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json", "manifest.json"}
     m = load_manifest(bundle_dir)
     assert m.format_version == FORMAT_VERSION and set(m.files) == names - {"manifest.json"}
-    assert m.parity["passed"] and m.parity["random"]["condition"] <= 1e-4
+    assert m.parity["passed"] and m.parity["random"]["condition"] <= 1e-4 and m.parity["random"]["text_features"] <= 1e-4
+    assert m.graphs["text"].outputs == ["text_features"] and "text_features" in m.graphs["encoder"].inputs
     assert m.time_points[3] == [1000.0, 300.0, 30.0] and m.preprocess.input_size == 64
     tok = json.loads((bundle_dir / "tokenizer.json").read_text())
     assert tok["truncation"]["max_length"] == m.text.max_tokens and tok["padding"] is None
@@ -63,7 +64,7 @@ def test_dynamic_batch_sizes(bundle_dir, batch):
     assert b.sample(enc.condition, "ode", 4, rng).shape == (batch, 6)
 
 
-@pytest.mark.parametrize("name", ["encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json"])
+@pytest.mark.parametrize("name", ["text.onnx", "encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json"])
 def test_a_flipped_byte_is_refused_naming_the_file(bundle_dir, tmp_path, name):
     copy = tmp_path / "bundle"
     copy.mkdir()
@@ -85,6 +86,18 @@ def test_a_newer_format_is_refused(bundle_dir, tmp_path):
     manifest["format_version"] = FORMAT_VERSION + 1
     (copy / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BundleError, match="newer"):
+        load_manifest(copy)
+
+
+def test_an_older_format_is_refused_with_the_rebuild_command(bundle_dir, tmp_path):
+    copy = tmp_path / "bundle"
+    copy.mkdir()
+    for p in bundle_dir.iterdir():
+        (copy / p.name).write_bytes(p.read_bytes())
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["format_version"] = 1  # one encoder graph from tokens: no text.onnx to cache
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="older.*make bundle"):
         load_manifest(copy)
 
 
