@@ -18,6 +18,7 @@ BUNDLE_DIR ?= bundles/default
 TRAIN_ARGS ?=
 
 .PHONY: help install test sheet bench-data bench-http lock clean model evaluate bundle serve
+.PHONY: docker
 
 help:
 	@echo "make serve       install, build the default bundle if needed, and serve it on LLGD_HOST:LLGD_PORT (127.0.0.1:8000)"
@@ -30,6 +31,7 @@ help:
 	@echo "make evaluate    evaluate $(MODEL_DIR)/model.pt on the fixed test splits into EVAL_JSON=$(EVAL_JSON)"
 	@echo "make bundle      export $(MODEL_DIR)/model.pt as an ONNX model bundle into BUNDLE_DIR=$(BUNDLE_DIR)"
 	@echo "make lock        re-lock the runtime (serve) dependencies into requirements/serve.lock"
+	@echo "make docker      build the service image $(IMAGE) (needs a Docker engine; none runs on the project's machines)"
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -67,6 +69,13 @@ $(BUNDLE_DIR)/manifest.json: $(MODEL_DIR)/model.pt
 
 serve: install $(BUNDLE_DIR)/manifest.json
 	LLGD_BUNDLE_DIR=$(BUNDLE_DIR) $(PY) -m service
+
+# Not runnable here (no Docker engine on the project's machines): tests/deploy checks the
+# Dockerfile statically and runs its runtime stage in a fresh venv instead. docs/deploy.md.
+IMAGE ?= llgd:0.1.0
+docker:
+	@docker info >/dev/null 2>&1 || { echo "make docker: no Docker engine reachable here; where one runs: docker build -t $(IMAGE) ."; exit 1; }
+	docker build -t $(IMAGE) .
 
 lock: install
 	$(PIP) install -q pip-tools
