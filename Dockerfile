@@ -71,7 +71,11 @@ ENV LLGD_BUNDLE_DIR=/app/bundles/default \
     LLGD_MAX_QUEUE=16 \
     LLGD_DRAIN_SECONDS=1 \
     LLGD_GRACE_SECONDS=20 \
-    LLGD_LOG_LEVEL=INFO
+    LLGD_LOG_LEVEL=INFO \
+    ORT_DISABLE_TELEMETRY=1
+# ORT_DISABLE_TELEMETRY: ONNX Runtime otherwise keeps a telemetry device ID under
+# $HOME/.cache/Microsoft/DeveloperTools; the image's root file system is read-only in
+# compose.yaml and deploy/k8s, and a robot's service has no business phoning home.
 
 USER 10001:10001
 EXPOSE 8000

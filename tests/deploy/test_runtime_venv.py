@@ -98,6 +98,7 @@ def app_dir(tmp_path_factory, build_stage, runtime_stage) -> Path:
     assert proc.returncode == 0, proc.stderr[-3000:]
     for path in app.rglob("*"):  # the image's files belong to root; the service only reads them
         path.chmod(path.stat().st_mode & ~0o222)
+    app.chmod(app.stat().st_mode & ~0o222)
     return app
 
 
@@ -106,8 +107,13 @@ def _image_env(runtime_stage, venv: Path, app: Path, **overrides: str) -> dict[s
     copy), the venv's python first on PATH, and nothing from this test process."""
     workdir = runtime_stage.workdir().rstrip("/")
     env = {k: v.replace(workdir, str(app), 1) if v.startswith(workdir + "/") else v for k, v in runtime_stage.env().items()}
-    env |= {"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(app.parent), "LANG": "C.UTF-8"}
+    # The image's user has no home folder: a HOME that does not exist shows any write to it.
+    env |= {"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(app.parent / "no-home"), "LANG": "C.UTF-8"}
     return env | overrides
+
+
+def _files(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")}
 
 
 def _free_port() -> int:
@@ -127,6 +133,7 @@ def server(venv, app_dir, runtime_stage, tmp_path_factory):
     with open(log, "w") as out:
         proc = subprocess.Popen([executable, *command[1:]], cwd=app_dir, env=env, stdout=out, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
+    files_before = _files(app_dir.parent)
     deadline = time.monotonic() + 180
     while True:
         assert proc.poll() is None, f"the service exited ({proc.returncode}): {log.read_text()[-3000:]}"
@@ -137,7 +144,7 @@ def server(venv, app_dir, runtime_stage, tmp_path_factory):
             pass
         assert time.monotonic() < deadline, f"not ready after 180 s: {log.read_text()[-3000:]}"
         time.sleep(0.3)
-    yield {"url": url, "proc": proc, "env": env, "log": log}
+    yield {"url": url, "proc": proc, "env": env, "log": log, "files_before": files_before}
     if proc.poll() is None:
         proc.kill()
         proc.wait(10)
@@ -222,3 +229,6 @@ def test_health_check_passes_while_up_and_fails_once_stopped(server, runtime_sta
     proc.wait(limit)
     assert proc.returncode in (0, -signal.SIGTERM), server["log"].read_text()[-3000:]
     assert health() != 0
+    # Nothing was written beside the code, the bundle or in HOME: a read-only root file
+    # system (deploy/k8s, compose.yaml) holds. (Permissions alone prove nothing to root.)
+    assert _files(app_dir.parent) == server["files_before"]
