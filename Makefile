@@ -18,12 +18,14 @@ BUNDLE_DIR ?= bundles/default
 TRAIN_ARGS ?=
 
 .PHONY: help install test sheet bench-data bench-http lock clean model evaluate bundle serve
+.PHONY: browser
 .PHONY: docker
 
 help:
 	@echo "make serve       install, build the default bundle if needed, and serve it on LLGD_HOST:LLGD_PORT (127.0.0.1:8000)"
 	@echo "make install     create $(VENV) with torch (CPU) and the train, serve and dev extras"
 	@echo "make test        install, then run the whole test suite (what CI runs)"
+	@echo "make browser     install chromium + chromium-driver with apt-get when missing (root; the demo page's test needs them)"
 	@echo "make sheet       install, then render a contact sheet of the synthetic test set to $(SHEET)"
 	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
 	@echo "make bench-http  p50/p90/p99 over HTTP for a 640x480 JPEG at 1, 3 and 10 steps, with the server's stage times"
@@ -33,17 +35,28 @@ help:
 	@echo "make lock        re-lock the runtime (serve) dependencies into requirements/serve.lock"
 	@echo "make docker      build the service image $(IMAGE) (needs a Docker engine; none runs on the project's machines)"
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml client/pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q $(TORCH_PIN)
 	$(PIP) install -q -e '.[train,serve,dev]'
+	$(PIP) install -q -e './client[draw]'
 	touch $@
 
 install: $(VENV)/.installed
 
-test: install
+test: install browser
 	$(PY) -m pytest -n 2 $(PYTEST_ARGS)
+
+# The demo page's test (tests/client/test_demo_page.py) drives Debian's chromium with its
+# chromedriver: installed here when missing and we are root (as CI is), without a prompt.
+browser:
+	@if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver || \
+	    { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; }; \
+	  else echo "make browser: install chromium and chromium-driver (apt-get, as root) for the demo page's test"; fi; \
+	fi
 
 sheet: install
 	$(PY) -m model.data.contact_sheet --split test_unseen --count 24 --out $(SHEET)

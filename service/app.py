@@ -27,6 +27,7 @@ from core.manifest import BundleError
 
 from .admission import Admission
 from .bodies import read_grasp_body
+from .demo import mount_demo
 from .engine import Answer, Engine
 from .errors import STATUS, ApiError, error_body, not_ready
 from .logs import LOG
@@ -266,6 +267,7 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
         total = (time.perf_counter() - state["start"]) * 1e3
         return JSONResponse(_answer_json(answer, fields, steps, seed, svc.manifest, total))
 
+    mount_demo(app)  # GET / : the demo page (service/static), behind the API key like the rest
     return app
 
 

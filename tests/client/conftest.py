@@ -62,8 +62,10 @@ def serve(bundle: Path, **env: str) -> Iterator[str]:
         while True:
             assert proc.poll() is None, f"the service exited with {proc.returncode}"
             try:
-                if httpx.get(url + "/readyz", timeout=5).status_code == 200:
+                ready = httpx.get(url + "/readyz", timeout=5)
+                if ready.status_code == 200:
                     break
+                assert "could not be loaded" not in ready.text, ready.text  # a stale LLGD_TEST_DEFAULT_BUNDLE?
             except httpx.TransportError:
                 pass
             assert time.monotonic() < deadline, "the service was not ready after 180 s"
