@@ -19,11 +19,20 @@ Sampler = Literal["consistency", "ode"]
 PROMPT_SCHEMA = {"minLength": 1, "maxLength": MAX_PROMPT_CHARS, "pattern": r"\S"}
 
 
+def _steps_by_sampler(schema: dict) -> None:
+    """In the OpenAPI view: the bound on ``steps`` depends on the sampler (20 for consistency,
+    the default; 1000 for ode), said with JSON Schema's if/then/else so that clients and
+    fuzzers generated from the document know it (``_check`` enforces it)."""
+    schema["if"] = {"properties": {"sampler": {"const": "ode"}}, "required": ["sampler"]}
+    schema["then"] = {"properties": {"steps": {"maximum": MAX_STEPS["ode"]}}}
+    schema["else"] = {"properties": {"steps": {"maximum": MAX_STEPS["consistency"]}}}
+
+
 class GraspFields(BaseModel):
     """The fields beside the image. Strict types: a float or a string where an integer is
     asked is refused (multipart fields are parsed to integers first, see ``bodies``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_steps_by_sampler)
 
     prompt: StrictStr = Field(description="What to grasp, 1-1000 characters after trimming whitespace",
                               examples=["grasp the red mug by its handle"], json_schema_extra=PROMPT_SCHEMA)
@@ -51,20 +60,22 @@ class GraspFields(BaseModel):
 class GraspJSON(GraspFields):
     """POST /grasp as ``application/json``."""
 
-    image: StrictStr = Field(description="The image file's bytes in base64 (a data: URL prefix is allowed)")
+    image: StrictStr = Field(description="The image file's bytes in base64 (a data: URL prefix is allowed)",
+                             json_schema_extra={"format": "byte", "contentEncoding": "base64"})
 
 
-def _no_null_defaults(schema: dict) -> None:
+def _multipart_schema(schema: dict) -> None:
     """A form field is there or not; it cannot be null (only the OpenAPI view needs this)."""
     for prop in schema.get("properties", {}).values():
         if prop.get("default", 0) is None:
             del prop["default"]
+    _steps_by_sampler(schema)
 
 
 class GraspMultipart(BaseModel):
     """POST /grasp as ``multipart/form-data`` (OpenAPI only; parsed by ``bodies``)."""
 
-    model_config = ConfigDict(json_schema_extra=_no_null_defaults)
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_multipart_schema)  # unknown parts are a 422
 
     image: bytes = Field(description="The image file (JPEG, PNG, WebP, BMP or GIF)", json_schema_extra={"format": "binary"})
     prompt: str = Field(json_schema_extra=PROMPT_SCHEMA)

@@ -1,0 +1,118 @@
+"""Schemathesis against the service's own OpenAPI document, over a real ``python -m service``
+process: every operation it declares, with inputs generated from the schema (valid ones and
+ones that break it), must never get a 5xx, and every answer must match the schema: status
+codes, content types, headers and bodies (the error body included).
+
+Bounded: a fixed number of examples per operation and mode (``EXAMPLES``), deterministic
+generation (the same inputs on every run, so a failure reproduces), and a per-example
+deadline. Not checked: that every schema-valid body is answered 200 (schemathesis'
+``positive_data_acceptance``): a generated ``image`` is random bytes, a 400 by design, and
+JSON Schema's ``integer`` admits ``3.0``, which the API refuses on purpose (docs/service.md).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from collections import Counter
+from datetime import timedelta
+from pathlib import Path
+
+import httpx
+import pytest
+
+schemathesis = pytest.importorskip("schemathesis")  # the dev extra
+from hypothesis import HealthCheck, settings  # noqa: E402
+from schemathesis import checks  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location("llgd_service_live", Path(__file__).with_name("live.py"))
+live = sys.modules.setdefault("llgd_service_live", importlib.util.module_from_spec(_spec))
+_spec.loader.exec_module(live)
+
+pytestmark = pytest.mark.slow
+EXAMPLES = 60  # per operation and generation mode
+
+
+@pytest.fixture(scope="module")
+def served(bundle_dir, tmp_path_factory):
+    server = live.start(bundle_dir, tmp_path_factory.mktemp("fuzz"))
+    yield server
+    live.stop(server)
+    errors = [line for line in server.access() if line["status"] >= 500 and line["route"] != "/readyz"]
+    assert not errors, errors[:5]  # the server's own view: no 5xx was ever answered
+
+
+@pytest.fixture(scope="module")
+def api_schema(served):
+    config = schemathesis.Config.from_dict({"generation": {"max-examples": EXAMPLES, "deterministic": True}})
+    return schemathesis.openapi.from_url(served.url + "/openapi.json", config=config)
+
+
+CHECKS = [
+    checks.not_a_server_error,
+    checks.status_code_conformance,
+    checks.content_type_conformance,
+    checks.response_headers_conformance,
+    checks.response_schema_conformance,
+    checks.negative_data_rejection,  # input the schema forbids is refused with a 4xx
+]
+
+
+def declared_operations() -> list[tuple[str, str, str]]:
+    """(METHOD, path, mode) of every operation in the OpenAPI document, read from the app in
+    process (building it loads no model), so that each gets its own test id. Negative
+    cases (input the schema forbids) exist only where there is input: a body or parameters."""
+    from service.app import create_app
+    from service.settings import Settings
+
+    doc = create_app(Settings(bundle_dir=Path("unused"))).openapi()
+    out = []
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            has_input = "requestBody" in op or op.get("parameters")
+            out += [(method.upper(), path, mode) for mode in (("positive", "negative") if has_input else ("positive",))]
+    return out
+
+
+# schemathesis' own pytest plugin (``schema.parametrize``, ``from_fixture``) does not run
+# under pytest 9, so its strategies are driven with Hypothesis directly: the same cases.
+@pytest.mark.parametrize("method,path,mode", declared_operations())
+def test_every_operation_against_its_schema(api_schema, method, path, mode):
+    from hypothesis import given
+
+    from schemathesis import GenerationMode
+
+    operation = api_schema[path][method]
+    seen: list[tuple[int, str | None]] = []
+
+    @given(case=operation.as_strategy(generation_mode=GenerationMode(mode)))
+    @settings(max_examples=EXAMPLES, deadline=timedelta(seconds=10), derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))
+    def fuzz(case) -> None:
+        response = case.call_and_validate(checks=CHECKS, timeout=30)
+        seen.append((response.status_code, case.media_type))
+
+    fuzz()
+    print(f"\n{method} {path} {mode}: {len(seen)} cases, statuses {sorted(Counter(s for s, _ in seen).items())}, "
+          f"bodies {sorted(Counter(str(m) for _, m in seen).items())}")
+    assert seen and all(status < 500 for status, _ in seen)
+    if (method, path, mode) == ("POST", "/grasp", "positive"):  # both declared bodies were sent
+        assert {media for _, media in seen} >= {"multipart/form-data", "application/json"}, seen
+
+
+def test_the_schema_declares_both_bodies_the_error_body_and_the_rules_it_can(api_schema, served):
+    """What the fuzzing above relies on: the document it is generated from says all of it."""
+    doc = httpx.get(served.url + "/openapi.json").json()
+    op = doc["paths"]["/grasp"]["post"]
+    content = op["requestBody"]["content"]
+    assert set(content) == {"multipart/form-data", "application/json"}
+    for status in ("400", "401", "413", "415", "422", "500", "503"):
+        assert op["responses"][status]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorBody")
+    schemas = doc["components"]["schemas"]
+    for media in content:
+        body = schemas[content[media]["schema"]["$ref"].rsplit("/", 1)[1]]
+        assert body["additionalProperties"] is False  # unknown fields are refused, and the schema says so
+        assert body["if"]["properties"]["sampler"] == {"const": "ode"}  # steps' bound depends on the sampler
+        assert body["else"]["properties"]["steps"]["maximum"] == 20
+    assert schemas["GraspJSON"]["properties"]["image"]["contentEncoding"] == "base64"
+    assert schemas["GraspMultipart"]["properties"]["image"]["format"] == "binary"
