@@ -17,7 +17,7 @@ REGRESSION_DIR ?= models/regression
 BUNDLE_DIR ?= bundles/default
 TRAIN_ARGS ?=
 
-.PHONY: help install test sheet bench-data bench-http lock clean model evaluate bundle serve
+.PHONY: help install test sheet bench bench-data bench-http lock clean model evaluate bundle serve
 .PHONY: browser
 .PHONY: docker
 
@@ -27,6 +27,7 @@ help:
 	@echo "make test        install, then run the whole test suite (what CI runs)"
 	@echo "make browser     install chromium + chromium-driver with apt-get when missing (root; the demo page's test needs them)"
 	@echo "make sheet       install, then render a contact sheet of the synthetic test set to $(SHEET)"
+	@echo "make bench       the benchmark suite (5 tables, ~5 min): bench/results/*.json and docs/benchmarks.md"
 	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
 	@echo "make bench-http  p50/p90/p99 over HTTP for a 640x480 JPEG at 1, 3 and 10 steps, with the server's stage times"
 	@echo "make model       train the default model from scratch on 2 CPU cores (<= 90 min) into $(RUN_DIR)"
@@ -72,7 +73,10 @@ evaluate: install
 		$(if $(wildcard $(REGRESSION_DIR)/model.pt),--regression $(REGRESSION_DIR)/model.pt)
 
 bench-http: install $(BUNDLE_DIR)/manifest.json
-	$(PY) bench/http_latency.py --bundle $(BUNDLE_DIR) --requests 100
+	$(PY) -m bench.http_latency --bundle $(BUNDLE_DIR) --requests 100
+
+bench: install
+	$(PY) -m bench --bundle $(BUNDLE_DIR)
 
 bundle: install
 	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR)

@@ -92,6 +92,8 @@ def merge(grasps: Sequence[Grasp], num_grasps: int) -> list[Ranked]:
     k = len(grasps)
     if k == 0 or num_grasps < 1:
         return []
+    if k == 1:
+        return [Ranked(grasps[0], 1.0, 1)]  # the whole rule for one hypothesis, without numpy's overhead
     agrees = agreement(as_array(grasps))
     clusters = _cluster(agrees)
     clusters.sort(key=len, reverse=True)  # stable: earlier-formed first on a tie

@@ -1,0 +1,224 @@
+"""Run the whole benchmark suite and write docs/benchmarks.md.
+
+    .venv/bin/python -m bench            # make bench: every table, about 5 minutes on 2 cores
+    .venv/bin/python -m bench --quick    # fewer requests per row, for trying changes
+
+Each table's JSON goes to bench/results/<name>.json; the Markdown (with the machine, the
+command and the plots) to docs/benchmarks.md. It re-exports the bundle first when the
+bundle is missing, from an older format, or not of the current models/default/model.pt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from . import accuracy, concurrency, denoise, engines, floor, tuning
+from .common import ROOT, machine, save, training_jobs
+
+DOCS = ROOT / "docs" / "benchmarks.md"
+PLOTS = ROOT / "docs" / "benchmarks"
+
+
+def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
+    """Export ``bundle`` (and its int8 sibling) again unless it is of ``checkpoint`` and of
+    this software's format; returns what was done."""
+    from core.manifest import FORMAT_VERSION, sha256_of
+
+    manifest = bundle / "manifest.json"
+    int8 = bundle.with_name(bundle.name + "-int8") / "manifest.json"
+    if manifest.is_file() and int8.is_file():
+        m = json.loads(manifest.read_text())
+        if m.get("format_version") == FORMAT_VERSION and m.get("training", {}).get("checkpoint_sha256") == sha256_of(checkpoint):
+            return "up to date"
+    cmd = [sys.executable, "-m", "export", "--checkpoint", str(checkpoint), "--out", str(bundle), "--quantize", "int8"]
+    if evaluation.is_file():
+        cmd += ["--evaluation", str(evaluation)]
+    print("re-exporting:", " ".join(cmd), file=sys.stderr, flush=True)
+    subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    return "re-exported"
+
+
+def check(value, limit, less: bool = True) -> str:
+    if value is None:
+        return "–"
+    ok = value <= limit if less else value >= limit
+    return "met" if ok else "**not met**"
+
+
+def targets(r: dict) -> list[list[object]]:
+    """The issue's targets against this run's figures."""
+    http = {(x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
+    rows = []
+    for steps, prompt, limit in ((3, "new", 15.0), (10, "new", 18.0), (3, "seen", 10.0)):
+        x = http.get((steps, prompt))
+        if x:
+            rows.append([f"HTTP p50, {steps} steps, {prompt} prompt", f"≤ {limit:g} ms", f"{x['p50']:.1f} ms", check(x["p50"], limit)])
+    for d in r["denoise"]["rows"]:
+        limit = {1: 0.1, 64: 1.0}.get(d["hypotheses"])
+        if limit:
+            rows.append([f"denoise per step, K = {d['hypotheses']}", f"≤ {limit:g} ms", f"{d['per_step_ms']:.3f} ms", check(d["per_step_ms"], limit)])
+    x = http.get((3, "seen"))
+    if x:
+        rest = x["p50"] - x["server_p50"]["encode"]
+        rows.append(["all but the encoder, p50 (3 steps: HTTP p50 − encode p50)", "≤ 5 ms", f"{rest:.1f} ms", check(rest, 5.0)])
+    whole = [e for e in r["engines"]["eager_vs_onnx"] if e["part"] == "model share (3 steps)" and e["threads"] == 1]
+    if whole:
+        rows.append(["ONNX Runtime vs torch eager (model share, 1 thread)", "≥ 1.5×", f"{whole[0]['ratio']:.2f}×", check(whole[0]["ratio"], 1.5, less=False)])
+    default = r["concurrency"]["configs"][0]["rows"]
+    eight = [c for c in default if c["clients"] == 8]
+    if eight:
+        c = eight[0]
+        errors = c["requests"] - c["ok"]
+        rows.append(["8 clients: throughput vs 1 client", "≥ 1.3×", f"{c['throughput_vs_1']:.2f}×", check(c["throughput_vs_1"], 1.3, less=False)])
+        rows.append(["8 clients: p99 / p50", "≤ 4", f"{c['p99_over_p50']:.2f}", check(c["p99_over_p50"], 4.0)])
+        rows.append(["8 clients: errors", "0", str(errors), "met" if errors == 0 else "**not met**"])
+    for f in r["floor"]["rows"]:
+        if f["part"] in ("text", "image+fusion"):
+            rows.append([f"encoder within 2× of its floor: {f['part']}", "≤ 2×", f"{f['measured_over_floor']:.2f}×", check(f["measured_over_floor"], 2.0)])
+    return rows
+
+
+def write_docs(r: dict, meta: dict) -> None:
+    from .common import table
+
+    PLOTS.mkdir(parents=True, exist_ok=True)
+    accuracy.plot(r["accuracy"], PLOTS / "accuracy_latency.png")
+    concurrency.plot(r["concurrency"], PLOTS / "concurrency.png")
+    m = meta["machine"]
+    shared = meta["training_jobs_start"] or meta["training_jobs_end"]
+    lines = [
+        "# Benchmarks",
+        "",
+        f"All five tables below come from **one run** of `{meta['command']}` ({meta['started']} UTC, {meta['seconds']:.0f} s), "
+        "on the default model (`models/default/model.pt`, bundle `bundles/default`). JSON: `bench/results/`.",
+        "",
+        f"- Machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['flags'])}); {m['os']}; Python {m['python']}, "
+        f"ONNX Runtime {m['onnxruntime']}, numpy {m['numpy']}, torch {r['engines'].get('torch', '?')}.",
+        "- CPU shared: " + ("**yes — a training job (`model.train`) was running during this run**, so every figure is "
+                             "pessimistic." if shared else "no `model.train` process ran during this run."),
+        f"- Bundle: {meta['bundle_state']}. Service settings: the defaults (`LLGD_MAX_CONCURRENCY=2`, 1 ONNX Runtime thread "
+        "per request, `LLGD_HYPOTHESES=16`, `LLGD_TEXT_CACHE_SIZE=1024`), unless a table says otherwise.",
+        "",
+        "## Against the targets",
+        "",
+        table(["target (issue 8)", "floor", "this run", ""], targets(r)),
+        "",
+        "## 1. Accuracy vs steps vs latency",
+        "",
+        "Success (%) on the fixed test splits from `models/default/evaluation.json` (`make evaluate`: 889 test_seen and "
+        f"906 test_unseen samples{'; **that file is older than the model**' if meta['evaluation_stale'] else ''}); "
+        "latency per request measured in this run, in process through the service's engine: decode a 640×480 JPEG, "
+        "preprocess, encode with a new prompt each request (no cache help), 16 hypotheses sampled and merged, 1 thread. "
+        "The teacher ODE (`sampler=ode`, the score network with Euler steps) stands in for the paper's slow diffusion "
+        "baselines. The paper: 35 / 106 / 264 ms at 1 / 3 / 10 steps on an A100, 26 s for its 1000-step baseline.",
+        "",
+        accuracy.markdown(r["accuracy"]),
+        "",
+        "![accuracy vs latency](benchmarks/accuracy_latency.png)",
+        "",
+        "## 2. End-to-end latency over HTTP",
+        "",
+        "`python -m service` (uvicorn) on loopback, one client (httpx, keep-alive), a 640×480 JPEG "
+        f"({r['http']['jpeg_bytes']} bytes), multipart, `num_grasps=1`; {r['http']['rows'][0]['requests']} timed requests "
+        "per row after 10 warm-up ones. *seen*: the same prompt every request (the text cache answers); *new*: a prompt "
+        "the service has not seen, every request (the text encoder runs). Stage columns are the medians of the server's "
+        "own `timing_ms`; *total* is the server's whole time for the request (parsing and queue included); *outside "
+        "server* is the client's time minus that (HTTP, loopback, the client).",
+        "",
+        __import__("bench.http_latency", fromlist=["markdown"]).markdown(r["http"]),
+        "",
+        "### The denoise stage, and the merge before and after",
+        "",
+        denoise.__doc__.strip().replace("\n", " "),
+        "",
+        denoise.markdown(r["denoise"]),
+        "",
+        "## 3. torch eager vs ONNX Runtime, float32 vs int8",
+        "",
+        engines.__doc__.strip().split("\n\n", 1)[1].replace("\n", " ") + " Same inputs on both sides, timed interleaved; "
+        "torch and ONNX Runtime get the same thread count.",
+        "",
+        engines.markdown(r["engines"]),
+        "",
+        "int8: the export's `--quantize int8` (dynamic quantization of the MatMul/Gemm weights of `text.onnx` and "
+        f"`encoder.onnx`); success on {r['engines']['float32_vs_int8'][0]['samples'] if r['engines']['float32_vs_int8'] else 0} "
+        "evaluation samples (half per test split) with the same noise, one hypothesis each.",
+        "",
+        "### ONNX Runtime settings",
+        "",
+        tuning.__doc__.strip().split("\n\n", 1)[1].replace("\n", " "),
+        "",
+        tuning.markdown(r["tuning"]),
+        "",
+        "## 4. Throughput and latency vs concurrency",
+        "",
+        concurrency.__doc__.strip().replace("\n", " ") + f" At most {r['concurrency']['requests_max']} requests or "
+        f"{r['concurrency']['seconds_max']:g} s per level, after 10 warm-up requests. The load generator shares the 2 cores "
+        "with the service.",
+        "",
+        concurrency.markdown(r["concurrency"]),
+        "",
+        "![throughput and latency vs concurrency](benchmarks/concurrency.png)",
+        "",
+        "## 5. The floor",
+        "",
+        floor.__doc__.strip().split("\n\n", 1)[1],
+        "",
+        floor.markdown(r["floor"]),
+        "",
+    ]
+    DOCS.write_text("\n".join(lines) + (meta.get("notes") or ""))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--bundle", type=Path, default=ROOT / "bundles" / "default")
+    parser.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "default" / "model.pt")
+    parser.add_argument("--evaluation", type=Path, default=ROOT / "models" / "default" / "evaluation.json")
+    parser.add_argument("--quick", action="store_true", help="fewer requests per row (numbers for trying, not for the docs)")
+    parser.add_argument("--no-docs", action="store_true", help="write the JSON only")
+    args = parser.parse_args(argv)
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    q = args.quick
+    started = datetime.now(timezone.utc)
+    t0 = time.perf_counter()
+    meta = {"command": "make bench" + (" (--quick)" if q else ""), "started": started.strftime("%Y-%m-%d %H:%M"),
+            "machine": machine(), "training_jobs_start": training_jobs()}
+    meta["bundle_state"] = fresh_bundle(args.bundle, args.checkpoint, args.evaluation)
+    meta["evaluation_stale"] = args.evaluation.stat().st_mtime < args.checkpoint.stat().st_mtime
+    int8 = args.bundle.with_name(args.bundle.name + "-int8")
+    steps = [
+        ("accuracy", lambda: accuracy.run(args.bundle, args.evaluation, requests=10 if q else 40)),
+        ("http", lambda: __import__("bench.http_latency", fromlist=["run"]).run(args.bundle, requests=30 if q else 150)),
+        ("denoise", lambda: denoise.run(args.bundle, repeats=10 if q else 40)),
+        ("engines", lambda: engines.run(args.bundle, int8, args.checkpoint, repeats=15 if q else 60, samples=40 if q else 200)),
+        ("tuning", lambda: tuning.run(args.bundle, repeats=15 if q else 40, seconds=2.0 if q else 4.0)),
+        ("concurrency", lambda: concurrency.run(args.bundle, requests=100 if q else 400, seconds=3.0 if q else 8.0)),
+        ("floor", lambda: floor.run(args.bundle, args.checkpoint, repeats=20 if q else 60)),
+    ]
+    results = {}
+    for name, fn in steps:
+        t = time.perf_counter()
+        log(f"bench: {name} ...")
+        results[name] = fn()
+        results[name]["seconds"] = time.perf_counter() - t
+        save(name, results[name])
+        log(f"bench: {name} took {results[name]['seconds']:.0f} s")
+    meta["training_jobs_end"] = training_jobs()
+    meta["seconds"] = time.perf_counter() - t0
+    save("run", meta | {"targets": targets(results)})
+    if not args.no_docs:
+        write_docs(results, meta)
+        log(f"wrote {DOCS.relative_to(ROOT)}")
+    print(json.dumps({"seconds": meta["seconds"], "targets": targets(results)}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""What the benchmarks share: the machine's description, the test image, percentiles, and
+a real service process on a free loopback port."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+STAGES = ("decode", "preprocess", "encode", "denoise", "total")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_flags() -> list[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                have = set(line.split(":", 1)[1].split())
+                return [f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8") if f in have]
+    except OSError:
+        pass
+    return []
+
+
+def training_jobs() -> list[str]:
+    """Command lines of ``model.train`` processes running now (they share the CPU)."""
+    out = subprocess.run(["pgrep", "-af", "model.train"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "pgrep" not in line and str(os.getpid()) != line.split()[0]]
+
+
+def machine() -> dict:
+    import onnxruntime
+
+    return {
+        "cpu": cpu_model(), "cores": len(os.sched_getaffinity(0)), "flags": cpu_flags(),
+        "python": platform.python_version(), "onnxruntime": onnxruntime.__version__, "numpy": np.__version__,
+        "os": f"{platform.system()} {platform.release()}",
+    }
+
+
+def scene(index: int = 4, size: tuple[int, int] = (640, 480)) -> tuple[np.ndarray, bytes, str]:
+    """A synthetic test scene stretched to ``size`` (RGB), as JPEG (quality 90), and its prompt."""
+    from model.data.synthetic import SyntheticDataset
+
+    s = SyntheticDataset("test_unseen", index + 1)[index]
+    image = cv2.resize(s.image, size, interpolation=cv2.INTER_LINEAR)
+    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return image, jpeg.tobytes(), s.prompt
+
+
+def new_prompt(i: int, base: str) -> str:
+    """A prompt the service has not seen (a different token sequence per ``i``)."""
+    return f"{base} ({i})"
+
+
+def pct(values, q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q))
+
+
+def median(values) -> float:
+    return float(np.median(np.asarray(values, dtype=float)))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Server:
+    url: str
+    process: subprocess.Popen
+
+
+@contextmanager
+def service(bundle: Path, **settings: object) -> Iterator[Server]:
+    """``python -m service`` on a free loopback port with LLGD_* ``settings``, ready."""
+    import httpx
+
+    port = free_port()
+    env = os.environ | {"LLGD_BUNDLE_DIR": str(bundle), "LLGD_PORT": str(port), "LLGD_LOG_LEVEL": "WARNING"}
+    env |= {f"LLGD_{k.upper()}": str(v) for k, v in settings.items()}
+    proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 180
+        with httpx.Client(base_url=url, timeout=5) as client:
+            while True:
+                try:
+                    if client.get("/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError(f"the service did not become ready: {proc.stderr.read().decode()[-2000:]}")
+                time.sleep(0.1)
+        yield Server(url, proc)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def save(name: str, data: dict) -> Path:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    return path
+
+
+def table(header: list[str], rows: list[list[object]]) -> str:
+    """A Markdown table; floats with 2 decimals unless already formatted."""
+    def cell(v: object) -> str:
+        return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)

@@ -1,0 +1,136 @@
+"""Table 3: the same model in torch eager and in the ONNX Runtime bundle (ratios from one
+run, same inputs, same thread count), and the float32 bundle against the int8 one (latency
+and success, same noise).
+
+Parts timed at batch 1 on the test scene and its prompt: the text encoder (MiniLM), the
+image encoder + fusion, one consistency step for K = 16 hypotheses, and the model's whole
+share of a request (text + image/fusion + 3 steps).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import median, scene, table
+
+
+def timed(fn, repeats: int) -> float:
+    """Median ms of ``fn()`` after 3 warm-up calls."""
+    for _ in range(3):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1e3)
+    return median(out)
+
+
+def parts_onnx(bundle, image: np.ndarray, prompt: str, hypotheses: int):
+    ids, mask, _ = bundle.tokens([prompt])
+    images = bundle.model_images([image])
+    feats = bundle.text_features(ids, mask)
+    cond, _ = bundle.run_condition(images, feats, mask)
+    batch = np.repeat(cond, hypotheses, 0)
+    x = np.random.default_rng(0).standard_normal((hypotheses, 6)).astype(np.float32)
+    t = np.full((hypotheses,), 1000.0, np.float32)
+    points = bundle.points(3)
+
+    def whole():
+        f = bundle.text_features(ids, mask)
+        c, _ = bundle.run_condition(images, f, mask)
+        bundle.sample(np.repeat(c, hypotheses, 0), "consistency", 3, np.random.default_rng(0))
+
+    return {"text": lambda: bundle.text_features(ids, mask), "image+fusion": lambda: bundle.run_condition(images, feats, mask),
+            "consistency step": lambda: bundle.f(x, t, batch), "model share (3 steps)": whole}, (ids, mask, images, points)
+
+
+def parts_torch(model, text, bundle, inputs, hypotheses: int):
+    import torch
+
+    from core.sampler import consistency_sample
+
+    ids, mask, images, points = inputs
+    ids_t, mask_t, images_t = torch.from_numpy(ids), torch.from_numpy(mask), torch.from_numpy(images)
+    with torch.no_grad():
+        feats = text(ids_t, mask_t)
+        cond = model.encoder(images_t, feats, mask_t)[0]
+    batch = cond.repeat(hypotheses, 1)
+    x = torch.from_numpy(np.random.default_rng(0).standard_normal((hypotheses, 6)).astype(np.float32))
+    t = torch.full((hypotheses,), 1000.0)
+
+    def f(x_t, tt, c):
+        return model.consistency(torch.from_numpy(x_t), torch.from_numpy(tt), torch.from_numpy(c)).numpy()
+
+    def whole():
+        fe = text(ids_t, mask_t)
+        c = model.encoder(images_t, fe, mask_t)[0].numpy()
+        consistency_sample(f, np.repeat(c, hypotheses, 0), points, bundle.schedule, np.random.default_rng(0), 6)
+
+    return {"text": lambda: text(ids_t, mask_t), "image+fusion": lambda: model.encoder(images_t, feats, mask_t),
+            "consistency step": lambda: model.consistency(x, t, batch), "model share (3 steps)": whole}
+
+
+def success(bundle, samples, steps_list=(1, 3)) -> dict:
+    from export.parity import decisions
+
+    enc = bundle.encode([s.image for s in samples], [s.prompt for s in samples])
+    return {steps: float(np.mean(decisions(bundle, samples, enc.condition, steps)[0])) for steps in steps_list}
+
+
+def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int = 50, thread_counts=(1, 2),
+        hypotheses: int = 16, samples: int = 200) -> dict:
+    import torch
+
+    from model.text import TextEncoder
+    from model.train import load_weights
+    from service.runtime import Bundle
+
+    image, _, prompt = scene()
+    model, _, _ = load_weights(checkpoint)
+    text = TextEncoder()
+    out: dict = {"checkpoint": str(checkpoint), "bundle": str(bundle_dir), "hypotheses": hypotheses, "torch": torch.__version__,
+                 "eager_vs_onnx": [], "float32_vs_int8": []}
+    with torch.no_grad():
+        for threads in thread_counts:
+            torch.set_num_threads(threads)
+            bundle = Bundle(bundle_dir, threads=threads)
+            onnx_parts, inputs = parts_onnx(bundle, image, prompt, hypotheses)
+            torch_parts = parts_torch(model, text, bundle, inputs, hypotheses)
+            for name in onnx_parts:
+                # interleaved, so a burst of load from elsewhere hits both sides alike
+                tt, to = [], []
+                for _ in range(3):
+                    tt.append(timed(torch_parts[name], repeats // 3))
+                    to.append(timed(onnx_parts[name], repeats // 3))
+                out["eager_vs_onnx"].append({"threads": threads, "part": name, "torch_ms": median(tt), "onnx_ms": median(to),
+                                             "ratio": median(tt) / median(to)})
+    torch.set_num_threads(len(__import__("os").sched_getaffinity(0)))
+    if int8_dir is not None and (int8_dir / "manifest.json").is_file():
+        from export.parity import evaluation_samples
+
+        chosen = evaluation_samples(samples)
+        for name, folder in (("float32", bundle_dir), ("int8", int8_dir)):
+            bundle = Bundle(folder, threads=1)
+            parts, _ = parts_onnx(bundle, image, prompt, hypotheses)
+            size = sum(p.stat().st_size for p in folder.iterdir() if p.suffix == ".onnx")
+            row = {"bundle": name, "text_ms": timed(parts["text"], repeats), "image_fusion_ms": timed(parts["image+fusion"], repeats),
+                   "onnx_mb": size / 1e6}
+            row |= {f"success_{k}": v for k, v in success(bundle, chosen).items()}
+            row["samples"] = len(chosen)
+            out["float32_vs_int8"].append(row)
+    return out
+
+
+def markdown(result: dict) -> str:
+    a = table(["threads", "part", "torch eager ms", "ONNX Runtime ms", "torch / ONNX"],
+              [[r["threads"], r["part"], r["torch_ms"], r["onnx_ms"], f"{r['ratio']:.2f}×"] for r in result["eager_vs_onnx"]])
+    if not result["float32_vs_int8"]:
+        return a
+    b = table(["bundle", "text ms", "image+fusion ms", "success 1 step %", "success 3 steps %", "ONNX files MB"],
+              [[r["bundle"], r["text_ms"], r["image_fusion_ms"], f"{100 * r['success_1']:.1f}", f"{100 * r['success_3']:.1f}",
+                f"{r['onnx_mb']:.0f}"] for r in result["float32_vs_int8"]])
+    return a + "\n\n" + b
