@@ -233,7 +233,7 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
 
     @app.get("/v1/model", tags=["model"], responses=_errors(503), summary="The model bundle's public manifest")
     async def model_info() -> dict[str, Any]:
-        if svc.manifest is None:
+        if svc.manifest is None or svc.phase == "failed":  # a bundle that failed its warm-up is not described as served
             svc.require_ready()
         return svc.manifest.public()
 
