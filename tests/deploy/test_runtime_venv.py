@@ -11,6 +11,7 @@ and part of the normal suite: it is what keeps the Dockerfile honest here.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -19,7 +20,9 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import httpx
@@ -52,22 +55,39 @@ def _canonical(name: str) -> str:
     return name.strip().lower().replace("_", "-").replace(".", "-")
 
 
+@contextmanager
+def _built_once(tmp_path_factory, name: str) -> Iterator[tuple[Path, bool]]:
+    """(folder, build?) for a folder that all xdist workers of this run share: the first
+    builds it, the others wait for it and use it, so the venv and the export are made once
+    per run rather than once per worker."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    path, done = root / name, root / f"{name}.done"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        build = not done.exists()
+        if build and path.exists():
+            shutil.rmtree(path)  # half built by a worker whose build failed
+        yield path, build
+        done.touch()  # not reached when the build failed: the next worker tries again
+
+
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory, runtime_stage) -> Path:
     """A fresh venv with the runtime stage's one pip install, run as the Dockerfile runs it."""
     tag = runtime_stage.base.split(":")[1].split("-")[0]
     assert f"{sys.version_info.major}.{sys.version_info.minor}" == tag, \
         f"this test runs Python {sys.version_info[:2]}, the image Python {tag}: the lock may not even install"
-    path = tmp_path_factory.mktemp("runtime") / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(path)], check=True, timeout=300)
-    (args,) = runtime_stage.pip_installs()
-    # --no-cache-dir keeps the image small; here pip's download cache is welcome.
-    args = [a for a in args if a != "--no-cache-dir"]
-    python = path / "bin" / "python"
-    proc = subprocess.run([str(python), "-m", "pip", "install", "-q", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=1200)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    check = subprocess.run([str(python), "-m", "pip", "check"], capture_output=True, text=True, timeout=120)
+    with _built_once(tmp_path_factory, "runtime-venv") as (path, build):
+        if build:
+            subprocess.run([sys.executable, "-m", "venv", str(path)], check=True, timeout=300)
+            (args,) = runtime_stage.pip_installs()
+            # --no-cache-dir keeps the image small; here pip's download cache is welcome.
+            args = [a for a in args if a != "--no-cache-dir"]
+            proc = subprocess.run([str(path / "bin" / "python"), "-m", "pip", "install", "-q", *args], cwd=ROOT,
+                                  capture_output=True, text=True, timeout=1200)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+    check = subprocess.run([str(path / "bin" / "python"), "-m", "pip", "check"], capture_output=True, text=True, timeout=120)
     assert check.returncode == 0, f"the lock is not complete under --no-deps: {check.stdout}"
     return path
 
@@ -76,8 +96,15 @@ def venv(tmp_path_factory, runtime_stage) -> Path:
 def app_dir(tmp_path_factory, build_stage, runtime_stage) -> Path:
     """The image's WORKDIR: what the runtime stage COPYs from the context, and the bundle it
     COPYs from the build stage, exported with the build stage's own command."""
-    app = tmp_path_factory.mktemp("image") / "app"
-    app.mkdir()
+    with _built_once(tmp_path_factory, "runtime-image") as (image, build):
+        app = image / "app"
+        if build:
+            _fill(app, build_stage, runtime_stage)
+    return app
+
+
+def _fill(app: Path, build_stage, runtime_stage) -> None:
+    app.mkdir(parents=True)
     for copy in runtime_stage.all("COPY"):
         source, target = copy.words()
         if "from" in copy.flags():
@@ -96,10 +123,8 @@ def app_dir(tmp_path_factory, build_stage, runtime_stage) -> Path:
     command = [sys.executable if w == "python" else w for w in words] + ["--parity-samples", "20"]
     proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    for path in app.rglob("*"):  # the image's files belong to root; the service only reads them
+    for path in [app, *app.rglob("*")]:  # the image's files belong to root; the service only reads them
         path.chmod(path.stat().st_mode & ~0o222)
-    app.chmod(app.stat().st_mode & ~0o222)
-    return app
 
 
 def _image_env(runtime_stage, venv: Path, app: Path, **overrides: str) -> dict[str, str]:
@@ -130,10 +155,10 @@ def server(venv, app_dir, runtime_stage, tmp_path_factory):
     executable = shutil.which(command[0], path=env["PATH"])
     assert executable == str(venv / "bin" / "python"), executable
     log = tmp_path_factory.mktemp("log") / "service.log"
+    files_before = _files(app_dir.parent)
     with open(log, "w") as out:
         proc = subprocess.Popen([executable, *command[1:]], cwd=app_dir, env=env, stdout=out, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
-    files_before = _files(app_dir.parent)
     deadline = time.monotonic() + 180
     while True:
         assert proc.poll() is None, f"the service exited ({proc.returncode}): {log.read_text()[-3000:]}"
