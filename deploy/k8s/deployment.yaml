@@ -66,7 +66,7 @@ spec:
             #   valueFrom: {secretKeyRef: {name: llgd, key: api-key}}
           resources:
             # requests = limits: the Guaranteed QoS class, and whole cores for the static
-            # CPU manager. Memory: 260 MiB idle, 420 MiB peak measured with 12-megapixel
+            # CPU manager. Memory: 257 MiB idle, 406 MiB peak measured with 12-megapixel
             # uploads (docs/deploy.md).
             requests:
               cpu: "2"
