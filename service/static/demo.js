@@ -142,6 +142,7 @@ function useFile(file) {
   if (!file) return;
   const img = new Image();
   img.onload = () => {
+    if (state.image) URL.revokeObjectURL(state.image.src); // the previous picture's memory
     state.file = file;
     state.image = img;
     state.drawn = 0;
@@ -151,7 +152,10 @@ function useFile(file) {
     $("submit").disabled = false;
     setStatus("Ready: type a prompt and find grasps.");
   };
-  img.onerror = () => setStatus(`${file.name} is not an image this browser can show.`, true);
+  img.onerror = () => {
+    URL.revokeObjectURL(img.src);
+    setStatus(`${file.name} is not an image this browser can show.`, true);
+  };
   img.src = URL.createObjectURL(file);
 }
 
