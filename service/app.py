@@ -88,8 +88,10 @@ class Service:
                 "warm_up_ms": round((time.perf_counter() - start) * 1e3, 1), "onnx_threads": s.onnx_threads,
                 "max_concurrency": s.max_concurrency, "max_queue": s.max_queue, "hypotheses": s.hypotheses}})
         except Exception as exc:  # the service stays up, not ready, and says why
+            # A BundleError names the file; anything else (ONNX Runtime refusing a graph, or the
+            # warm-up request failing in one) is said with the stage it happened in.
+            self.error = str(exc) if isinstance(exc, BundleError) else f"{self.phase} failed: {type(exc).__name__}: {exc}"
             self.phase = "failed"
-            self.error = str(exc) if isinstance(exc, BundleError) else f"{type(exc).__name__}: {exc}"
             LOG.error("the model bundle could not be loaded; the service will not become ready",
                       exc_info=not isinstance(exc, BundleError),
                       extra={"fields": {"bundle": str(s.bundle_dir), "reason": self.error}})
