@@ -17,7 +17,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import NoReturn, Sequence
 
 from ._client import DEFAULT_TIMEOUT_S, DEFAULT_URL, GraspClient
 from ._errors import APIError, ConnectionFailed, LLGDError, RequestTimeout
@@ -28,14 +28,21 @@ EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_CONNECTION = 0, 1, 2, 3
 PROG = "llgd-client"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a usage error said in one line (the usage itself is in --help)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{PROG}: error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("--url", default=os.environ.get("LLGD_URL", DEFAULT_URL),
                         help="the service (default: $LLGD_URL, else %(default)s)")
     common.add_argument("--api-key", default=os.environ.get("LLGD_API_KEY"),
                         help="bearer key when the service needs one (default: $LLGD_API_KEY)")
     common.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="seconds (default %(default)s)")
-    parser = argparse.ArgumentParser(prog=PROG, description="Grasp rectangles from the LLGD service.")
+    parser = _Parser(prog=PROG, description="Grasp rectangles from the LLGD service.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="{grasp,health}")
     g = sub.add_parser("grasp", parents=[common], help="grasps for what PROMPT names in IMAGE")
     g.add_argument("image", type=Path, help="an image file (JPEG, PNG, WebP, BMP)")
@@ -105,7 +112,7 @@ def _fail(message: str, code: int) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)  # exits 2 on a usage error, with argparse's message
+    args = _parser().parse_args(argv)  # exits 2 on a usage error
     try:
         with GraspClient(args.url, api_key=args.api_key, timeout=args.timeout) as client:
             return _grasp(client, args) if args.command == "grasp" else _health(client)

@@ -80,6 +80,7 @@ def test_the_key_comes_from_llgd_api_key(keyed_server, api_key, scene):
 def test_usage_errors_exit_2(args):
     p = run(*args)
     assert p.returncode == 2, (args, p.returncode, p.stderr)
+    assert "--help" in one_line_error(p)
 
 
 def test_a_missing_image_file_exits_2(server, tmp_path):
