@@ -53,7 +53,7 @@ def check(value, limit, less: bool = True) -> str:
 
 def targets(r: dict) -> list[list[object]]:
     """The issue's targets against this run's figures."""
-    http = {(x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
+    http = {(x["steps"], x["prompt"]): x for x in r["http"]["rows"] if x.get("bundle", "float32") == "float32"}
     rows = []
     for steps, prompt, limit in ((3, "new", 15.0), (10, "new", 18.0), (3, "seen", 10.0)):
         x = http.get((steps, prompt))
@@ -128,8 +128,9 @@ def write_docs(r: dict, meta: dict) -> None:
         f"({r['http']['jpeg_bytes']} bytes), multipart, `num_grasps=1`; {r['http']['rows'][0]['requests']} timed requests "
         "per row after 10 warm-up ones. *seen*: the same prompt every request (the text cache answers); *new*: a prompt "
         "the service has not seen, every request (the text encoder runs). Stage columns are the medians of the server's "
-        "own `timing_ms`; *total* is the server's whole time for the request (parsing and queue included); *outside "
-        "server* is the client's time minus that (HTTP, loopback, the client).",
+        "own `timing_ms`; *total* is the server's whole time for the request; *server other* is total minus the four "
+        "stages (parsing the body, the queue, the hand-off to a worker thread, the JSON); *outside server* is the "
+        "client's time minus total (HTTP, loopback, the client). The int8 rows serve `bundles/default-int8` (table 3).",
         "",
         __import__("bench.http_latency", fromlist=["markdown"]).markdown(r["http"]),
         "",
@@ -195,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     int8 = args.bundle.with_name(args.bundle.name + "-int8")
     steps = [
         ("accuracy", lambda: accuracy.run(args.bundle, args.evaluation, requests=10 if q else 40)),
-        ("http", lambda: __import__("bench.http_latency", fromlist=["run"]).run(args.bundle, requests=30 if q else 150)),
+        ("http", lambda: __import__("bench.http_latency", fromlist=["run"]).run(
+            args.bundle, requests=30 if q else 150, also={"int8": int8} if (int8 / "manifest.json").is_file() else None)),
         ("denoise", lambda: denoise.run(args.bundle, repeats=10 if q else 40)),
         ("engines", lambda: engines.run(args.bundle, int8, args.checkpoint, repeats=15 if q else 60, samples=40 if q else 200)),
         ("tuning", lambda: tuning.run(args.bundle, repeats=15 if q else 40, seconds=2.0 if q else 4.0)),

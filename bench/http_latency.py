@@ -34,26 +34,33 @@ def measure(url: str, jpeg: bytes, prompt: str, steps: int, requests: int, warmu
            "p50": pct(walls, 50), "p90": pct(walls, 90), "p99": pct(walls, 99)}
     out["server_p50"] = {s: median(v) for s, v in stages.items()}
     out["outside_server_p50"] = median([w - t for w, t in zip(walls, stages["total"])])  # HTTP, client and loopback
+    # the server's time outside the four stages: parsing the body, the queue, the worker hand-off, JSON
+    out["server_other_p50"] = median([r[-1] - sum(r[:-1]) for r in zip(*(stages[s] for s in STAGES))])
     return out
 
 
-def run(bundle: Path, requests: int = 100, warmup: int = 10, steps_list=(1, 3, 10), settings: dict | None = None) -> dict:
+def run(bundle: Path, requests: int = 100, warmup: int = 10, steps_list=(1, 3, 10), settings: dict | None = None,
+        also: dict[str, Path] | None = None, also_steps=(3,)) -> dict:
+    """Rows for ``bundle`` at ``steps_list``, and for each bundle of ``also`` (label -> folder)
+    at ``also_steps``."""
     _, jpeg, prompt = scene()
     rows = []
-    with service(bundle, **(settings or {})) as server:
-        base = 0
-        for steps in steps_list:
-            for fresh in (False, True):
-                rows.append(measure(server.url, jpeg, prompt, steps, requests, warmup, fresh, start=base))
-                base += warmup + requests
+    base = 0
+    for label, folder, counts in [("float32", bundle, steps_list)] + [(k, v, also_steps) for k, v in (also or {}).items()]:
+        with service(folder, **(settings or {})) as server:
+            for steps in counts:
+                for fresh in (False, True):
+                    rows.append(measure(server.url, jpeg, prompt, steps, requests, warmup, fresh, start=base) | {"bundle": label})
+                    base += warmup + requests
     return {"bundle": str(bundle), "image": "640x480 JPEG", "jpeg_bytes": len(jpeg), "prompt": prompt,
             "settings": settings or {}, "rows": rows}
 
 
 def markdown(result: dict) -> str:
-    header = ["steps", "prompt", "p50 ms", "p90 ms", "p99 ms"] + [f"{s} p50" for s in STAGES] + ["outside server p50"]
-    rows = [[r["steps"], r["prompt"], r["p50"], r["p90"], r["p99"]] + [r["server_p50"][s] for s in STAGES]
-            + [r["outside_server_p50"]] for r in result["rows"]]
+    header = (["bundle", "steps", "prompt", "p50 ms", "p90 ms", "p99 ms"] + [f"{s} p50" for s in STAGES]
+              + ["server other p50", "outside server p50"])
+    rows = [[r.get("bundle", "float32"), r["steps"], r["prompt"], r["p50"], r["p90"], r["p99"]] + [r["server_p50"][s] for s in STAGES]
+            + [r["server_other_p50"], r["outside_server_p50"]] for r in result["rows"]]
     return table(header, rows)
 
 

@@ -115,31 +115,62 @@ def encoder_latency_ms(bundle: Bundle, samples, repeats: int = 30) -> float:
     return float(np.median(times))
 
 
+CALIBRATION_SAMPLES = 64  # training-split samples whose activations set the static int8 ranges
+
+
+def calibration_feeds(folder: Path, count: int = CALIBRATION_SAMPLES) -> list[dict]:
+    """encoder.onnx inputs of the first ``count`` training samples, through the bundle's own
+    preprocessing and text.onnx: what static quantization measures activation ranges on
+    (training data, never the test splits it is judged on)."""
+    bundle = Bundle(folder, threads=1)
+    feeds = []
+    for s in SyntheticDataset("train", count):
+        ids, mask, _ = bundle.tokens([s.prompt])
+        feeds.append({"image": bundle.model_images([s.image]), "text_features": bundle.text_features(ids, mask), "attention_mask": mask})
+    return feeds
+
+
 def quantize_graphs(folder: Path, out: Path) -> list[str]:
-    """Dynamic int8 quantization of the encoder graphs of ``folder`` into ``out`` (a copy of
-    it): the names of the files replaced. MatMul/Gemm only: the text encoder's weights are
-    most of the bytes, and ONNX Runtime's dynamically quantized convolutions (ConvInteger)
-    run slower than float32 ones here."""
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    """int8 versions of the encoder graphs of ``folder`` written into ``out`` (a copy of it);
+    returns the names of the files replaced.
+
+    - text.onnx: dynamic quantization of the MatMul/Gemm weights. MiniLM's weights are most
+      of its bytes, and at batch 1 reading them is most of its time.
+    - encoder.onnx: static QDQ quantization of the convolutions (per-channel int8 weights,
+      uint8 activations with ranges calibrated on training samples), which ONNX Runtime runs
+      with VNNI int8 kernels. Dynamically quantized convolutions (ConvInteger) run slower
+      than float32 here, and quantizing the fusion's MatMuls too cost accuracy for no speed.
+    """
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_dynamic, quantize_static
 
     manifest = load_manifest(folder, verify=False)
-    names = [manifest.graphs[g].file for g in ("text", "encoder") if g in manifest.graphs]
-    for name in names:
-        quantize_dynamic(str(folder / name), str(out / name), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
-    return names
+    text, encoder = manifest.graphs["text"].file, manifest.graphs["encoder"].file
+    quantize_dynamic(str(folder / text), str(out / text), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+
+    class Feeds(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.feeds = iter(calibration_feeds(folder))
+
+        def get_next(self):
+            return next(self.feeds, None)
+
+    quantize_static(str(folder / encoder), str(out / encoder), Feeds(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["Conv"],
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True)
+    return [text, encoder]
 
 
 def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
-    """An int8 copy of the bundle (ONNX Runtime dynamic quantization of text.onnx and
-    encoder.onnx), with its latency and success next to float32's; ``kept`` when success
-    drops by at most 1 point and the encoder is faster."""
+    """An int8 copy of the bundle (``quantize_graphs``), with its latency and success next to
+    float32's; ``kept`` when success drops by at most 1 point and the encoder is faster."""
     if out.exists():
         shutil.rmtree(out)
     shutil.copytree(folder, out)
     graphs = quantize_graphs(folder, out)
     manifest = load_manifest(folder)
     files = dict(manifest.files) | {name: sha256_of(out / name) for name in graphs}
-    write_manifest(out, manifest.model_copy(update={"files": files, "version": manifest.version + "-int8"}))
+    # float32's parity report does not hold for int8: replaced by the quantization report below
+    int8 = manifest.model_copy(update={"files": files, "version": manifest.version + "-int8", "parity": {}})
+    write_manifest(out, int8)
     samples = evaluation_samples(count)
     report: dict = {}
     for name, path in (("float32", folder), ("int8", out)):
@@ -153,5 +184,7 @@ def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Calla
     report["max_success_drop"] = drop
     report["speedup"] = report["float32"]["encoder_ms_batch1"] / report["int8"]["encoder_ms_batch1"]
     report["kept"] = drop <= 0.01 and report["speedup"] > 1.0  # slower is never worth it
+    report["method"] = {"text.onnx": "dynamic int8, MatMul/Gemm", "encoder.onnx": f"static QDQ int8, Conv, {CALIBRATION_SAMPLES} training samples"}
+    write_manifest(out, int8.model_copy(update={"parity": {"int8": report}}))
     log(f"int8: {report}")
     return report

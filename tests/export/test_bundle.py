@@ -135,3 +135,30 @@ def test_the_bundle_runs_without_torch(bundle_dir):
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip() == "ok True"
+
+
+def test_int8_graphs_are_quantized_and_stay_close(bundle_dir, tmp_path):
+    """quantize_graphs: MiniLM's MatMuls dynamically, the image encoder's convolutions
+    statically (calibrated on training samples); the int8 bundle verifies and runs, and its
+    condition stays near float32's on a real scene."""
+    import onnx
+
+    from export.parity import quantize_graphs
+    from model.data.synthetic import SyntheticDataset
+    from core.manifest import sha256_of, write_manifest
+
+    copy = tmp_path / "int8"
+    copy.mkdir()
+    for p in bundle_dir.iterdir():
+        (copy / p.name).write_bytes(p.read_bytes())
+    assert quantize_graphs(bundle_dir, copy) == ["text.onnx", "encoder.onnx"]
+    ops = {name: {n.op_type for n in onnx.load(str(copy / name)).graph.node} for name in ("text.onnx", "encoder.onnx")}
+    assert "MatMulInteger" in ops["text.onnx"] or "DynamicQuantizeMatMul" in ops["text.onnx"]
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops["encoder.onnx"]
+    m = load_manifest(bundle_dir)
+    write_manifest(copy, m.model_copy(update={"files": dict(m.files) | {n: sha256_of(copy / n) for n in ("text.onnx", "encoder.onnx")}}))
+    s = SyntheticDataset("test_seen", 1)[0]
+    f32, i8 = Bundle(bundle_dir).encode([s.image], [s.prompt]), Bundle(copy).encode([s.image], [s.prompt])
+    a, b = f32.condition.ravel(), i8.condition.ravel()
+    cosine = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    assert not np.array_equal(a, b) and cosine > 0.95, cosine  # changed by rounding, not broken
