@@ -4,7 +4,8 @@ Paths and bytes go as they are (the server judges the format by the bytes). A nu
 is **RGB** (``(H, W, 3)``; ``(H, W)`` gray and ``(H, W, 4)`` RGBA are taken too), uint8 or
 uint16, as ``PIL`` and ``matplotlib`` give it; an array from ``cv2.imread`` is BGR: turn it
 with ``cv2.cvtColor(img, cv2.COLOR_BGR2RGB)`` first. It is encoded once per call, before
-any retry: PNG (lossless) by default, or JPEG at the client's ``jpeg_quality``.
+any retry. Lossless by default: 8-bit gray or RGB up to ``BMP_MAX_BYTES`` of pixels as
+BMP, anything else as PNG; or JPEG at the client's ``jpeg_quality``.
 """
 
 from __future__ import annotations
@@ -16,9 +17,12 @@ from typing import Any, Union
 # A path, the bytes of an image file, or a numpy array (typed loosely: numpy is optional).
 ImageInput = Union[str, "os.PathLike[str]", bytes, bytearray, memoryview, Any]
 
-# PNG compression level for arrays: 1 is several times faster than OpenCV's default 3 at a
-# slightly larger upload; on a LAN the encode time matters more than the bytes.
-PNG_COMPRESSION = 1
+# Lossless encoding of arrays, measured on a 640x480 synthetic scene (noisy, as photos are):
+# BMP 0.1 ms to encode and to decode, 0.9 MB; PNG at level 1 25-45 ms and 10 ms, 0.5 MB.
+# Raw pixels win while the upload is small (about 7 ms for 0.9 MB on gigabit); past
+# BMP_MAX_BYTES the bytes dominate and near the service's 10 MiB default limit, so PNG.
+BMP_MAX_BYTES = 4 * 1024 * 1024
+PNG_COMPRESSION = 1  # several times faster than OpenCV's default 3, for a slightly larger file
 DRAW_EXTRA_HINT = "install the draw extra: pip install 'llgd-client[draw]'"
 
 
@@ -59,11 +63,15 @@ def encode_array(array: Any, jpeg_quality: int | None = None) -> tuple[str, byte
     else:
         raise ValueError(f"the array must be (H, W), (H, W, 3) RGB or (H, W, 4) RGBA; got shape {a.shape}")
     if jpeg_quality is None:
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
-        name, media = "image.png", "image/png"
+        if a.dtype == np.uint8 and (a.ndim == 2 or a.shape[2] == 3) and a.nbytes <= BMP_MAX_BYTES:
+            ok, buf = cv2.imencode(".bmp", np.ascontiguousarray(bgr))
+            name, media = "image.bmp", "image/bmp"
+        else:  # 16-bit, alpha, or large: PNG keeps every bit and is smaller
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+            name, media = "image.png", "image/png"
     else:
         if a.dtype != np.uint8 or (a.ndim == 3 and a.shape[2] == 4):
-            raise ValueError("JPEG takes 8-bit gray or RGB arrays; leave jpeg_quality unset to send PNG")
+            raise ValueError("JPEG takes 8-bit gray or RGB arrays; leave jpeg_quality unset to send it losslessly")
         ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(bgr), [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
         name, media = "image.jpg", "image/jpeg"
     if not ok:

@@ -27,6 +27,18 @@ def test_path_bytes_and_rgb_array_give_the_same_answer(server, scene):
     assert (swapped.presence, swapped.grasps) != (from_array.presence, from_array.grasps)
 
 
+def test_a_large_array_goes_losslessly_and_gives_its_files_answer(server, scene, tmp_path):
+    import cv2
+
+    big = np.ascontiguousarray(np.repeat(np.repeat(scene.image, 6, axis=0), 6, axis=1))  # 1344 px: sent as PNG
+    path = tmp_path / "big.png"
+    assert cv2.imwrite(str(path), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+    with GraspClient(server) as client:
+        from_array = client.grasp(big, scene.prompt, seed=SEED)
+        from_file = client.grasp(path, scene.prompt, seed=SEED)
+    assert from_array.image_size == (1344, 1344) and from_array.grasps == from_file.grasps
+
+
 def test_the_result_is_typed_and_consistent(server, scene):
     with GraspClient(server) as client:
         r = client.grasp(scene.path, scene.prompt, steps=1, seed=SEED)
