@@ -96,8 +96,11 @@ class Service:
                       exc_info=not isinstance(exc, BundleError),
                       extra={"fields": {"bundle": str(s.bundle_dir), "reason": self.error}})
 
-    def require_ready(self) -> Engine:
-        if self.shutting_down:
+    def require_ready(self, draining_ok: bool = False) -> Engine:
+        """The engine, or 503 ``not_ready``. ``draining_ok``: for POST /grasp, which is still
+        served while shutting down: during the drain a load balancer may send requests until
+        it has seen /readyz turn 503, and after it the listener is closed."""
+        if self.shutting_down and not draining_ok:
             raise not_ready("the service is shutting down; send the request to another replica")
         if self.phase == "failed":
             raise not_ready(f"the model bundle could not be loaded: {self.error}")
@@ -243,7 +246,7 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
               summary="Grasp rectangles for the object a prompt names", openapi_extra=_GRASP_BODY)
     async def grasp(request: Request) -> Response:
         state = request.scope["state"]
-        engine = svc.require_ready()
+        engine = svc.require_ready(draining_ok=True)
         image, fields = read_grasp_body(request.headers.get("content-type"), await request.body())
         steps, seed = _defaults(fields, settings)
         state["log"].update(prompt_chars=len(fields.prompt), steps=steps, sampler=fields.sampler,
