@@ -34,7 +34,7 @@ class _Core:
     def __init__(self, base_url: str, api_key: str | None, timeout: Timeout, retries: int | Retry,
                  jpeg_quality: int | None) -> None:
         if jpeg_quality is not None and not 1 <= jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must be 1-100 or None (PNG, lossless); got {jpeg_quality}")
+            raise ValueError(f"jpeg_quality must be 1-100, or None to send arrays losslessly; got {jpeg_quality}")
         self.base_url = base_url.rstrip("/")
         self.retry = Retry.of(retries)
         self.jpeg_quality = jpeg_quality
@@ -97,9 +97,9 @@ class GraspClient:
 
     ``timeout``: seconds (connect capped at ``DEFAULT_CONNECT_TIMEOUT_S``) or an
     ``httpx.Timeout``. ``retries``: how many times to retry a refused connection or a 503,
-    or a ``Retry``. ``jpeg_quality``: numpy arrays are sent as PNG (lossless) unless this
-    names a JPEG quality (1-100). ``transport``: an ``httpx`` transport (tests).
-    """
+    or a ``Retry``. ``jpeg_quality``: numpy arrays are sent losslessly (BMP while small,
+    else PNG) unless this names a JPEG quality (1-100). ``transport``: an ``httpx``
+    transport (tests)."""
 
     def __init__(self, base_url: str = DEFAULT_URL, api_key: str | None = None, timeout: Timeout = DEFAULT_TIMEOUT_S,
                  retries: int | Retry = _retry.DEFAULT_RETRIES, *, jpeg_quality: int | None = None,
