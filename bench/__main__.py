@@ -84,6 +84,46 @@ def targets(r: dict) -> list[list[object]]:
     return rows
 
 
+def findings(r: dict) -> list[str]:
+    """The closing note: what the tables say, with their numbers."""
+    out = []
+    http = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
+    seen, new = http.get(("float32", 3, "seen")), http.get(("float32", 3, "new"))
+    if seen and new:
+        out.append(f"**Text cache** (table 2, 3 steps): a seen prompt's encode stage takes {seen['server_p50']['encode']:.1f} ms "
+                   f"against {new['server_p50']['encode']:.1f} ms for a new one, and the request {seen['p50']:.1f} ms against "
+                   f"{new['p50']:.1f} ms at p50 ({new['p50'] / seen['p50']:.2f}×).")
+        rest = {k: seen["server_p50"][k] for k in ("decode", "preprocess", "denoise")}
+        out.append(f"**Everything but the encoder** (seen prompt, 3 steps, p50): decode {rest['decode']:.1f} ms, preprocess "
+                   f"{rest['preprocess']:.1f}, denoise {rest['denoise']:.1f}, the server's other work (body parsing, queue, "
+                   f"hand-off, JSON) {seen['server_other_p50']:.1f}, HTTP and the client outside the server "
+                   f"{seen['outside_server_p50']:.1f}.")
+    i8 = http.get(("int8", 3, "new"))
+    if new and i8:
+        out.append(f"**int8 bundle** (table 2, new prompt, 3 steps): p50 {i8['p50']:.1f} ms against {new['p50']:.1f} ms for float32, "
+                   f"encode {i8['server_p50']['encode']:.1f} against {new['server_p50']['encode']:.1f} ms; success in table 3.")
+    for m in r["denoise"]["merge"]:
+        if m["hypotheses"] == 16:
+            out.append(f"**Merge on arrays** (16 hypotheses): {m['arrays_ms']:.2f} ms against {m['pairwise_ms']:.1f} ms pair by pair "
+                       f"({m['ratio']:.0f}×), the same answer.")
+    whole = {e["threads"]: e for e in r["engines"]["eager_vs_onnx"] if e["part"] == "model share (3 steps)"}
+    if 1 in whole:
+        out.append(f"**ONNX Runtime vs torch eager** (the model's share of a request, 1 thread): {whole[1]['onnx_ms']:.1f} ms against "
+                   f"{whole[1]['torch_ms']:.1f} ms ({whole[1]['ratio']:.2f}×).")
+    ts = r["tuning"]["threads_spinning"]
+    if ts:
+        best_alone = min(ts, key=lambda x: x["alone_ms"])
+        best_two = max(ts, key=lambda x: x["two_streams_per_s"])
+        out.append(f"**ONNX Runtime settings**: alone, the fastest is {best_alone['threads']} thread(s) with spinning "
+                   f"{'on' if best_alone['spinning'] else 'off'} ({best_alone['alone_ms']:.1f} ms); for two requests at once, "
+                   f"{best_two['threads']} thread(s) with spinning {'on' if best_two['spinning'] else 'off'} "
+                   f"({best_two['two_streams_per_s']:.0f} req/s).")
+    for f in r["floor"]["rows"]:
+        out.append(f"**Floor, {f['part']}**: {f['measured_ms']:.2f} ms measured, {f['floor_ms']:.2f} ms floor ({f['bound']}-bound), "
+                   f"{f['measured_over_floor']:.1f}×.")
+    return ["- " + x for x in out]
+
+
 def write_docs(r: dict, meta: dict) -> None:
     from .common import table
 
@@ -173,6 +213,12 @@ def write_docs(r: dict, meta: dict) -> None:
         "",
         floor.markdown(r["floor"]),
         "",
+        "## Closing note",
+        "",
+        f"From this one run of `{meta['command']}`:",
+        "",
+        *findings(r),
+        "",
     ]
     DOCS.write_text("\n".join(lines) + (meta.get("notes") or ""))
 
@@ -184,7 +230,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--evaluation", type=Path, default=ROOT / "models" / "default" / "evaluation.json")
     parser.add_argument("--quick", action="store_true", help="fewer requests per row (numbers for trying, not for the docs)")
     parser.add_argument("--no-docs", action="store_true", help="write the JSON only")
+    parser.add_argument("--docs-only", action="store_true", help="write docs/benchmarks.md again from bench/results/")
     args = parser.parse_args(argv)
+    if args.docs_only:
+        from .common import RESULTS
+
+        names = ("accuracy", "http", "denoise", "engines", "tuning", "concurrency", "floor")
+        results = {n: json.loads((RESULTS / f"{n}.json").read_text()) for n in names}
+        write_docs(results, json.loads((RESULTS / "run.json").read_text()))
+        return 0
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     q = args.quick
     started = datetime.now(timezone.utc)

@@ -58,11 +58,12 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
-    for c in result["configs"]:
+    for n, c in enumerate(result["configs"]):
         xs = [r["clients"] for r in c["rows"]]
-        a.plot(xs, [r["throughput_rps"] for r in c["rows"]], marker="o", label=c["name"])
-        b.plot(xs, [r["p50"] for r in c["rows"]], marker="o", label=f"p50")
-        b.plot(xs, [r["p99"] for r in c["rows"]], marker="x", linestyle="--", label=f"p99")
+        short = c["name"].split(" (")[0]
+        line = a.plot(xs, [r["throughput_rps"] for r in c["rows"]], marker="o", label=c["name"])[0]
+        b.plot(xs, [r["p50"] for r in c["rows"]], marker="o", color=line.get_color(), label=f"p50, {short}")
+        b.plot(xs, [r["p99"] for r in c["rows"]], marker="x", linestyle="--", color=line.get_color(), label=f"p99, {short}")
     for ax in (a, b):
         ax.set_xscale("log", base=2)
         ax.set_xticks([1, 2, 4, 8, 16], labels=["1", "2", "4", "8", "16"])

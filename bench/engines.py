@@ -17,12 +17,14 @@ import numpy as np
 from .common import median, scene, table
 
 
-def timed(fn, repeats: int) -> float:
-    """Median ms of ``fn()`` after 3 warm-up calls."""
+def timed(fn, repeats: int, budget_s: float = 3.0) -> float:
+    """Median ms of ``fn()`` over ``repeats`` calls after 3 warm-up calls, or over as many as
+    fit in ``budget_s`` (at least 3): a suite stays bounded when something is slow."""
     for _ in range(3):
         fn()
-    out = []
-    for _ in range(repeats):
+    out: list[float] = []
+    stop = time.perf_counter() + budget_s
+    while len(out) < repeats and (len(out) < 3 or time.perf_counter() < stop):
         t = time.perf_counter()
         fn()
         out.append((time.perf_counter() - t) * 1e3)
