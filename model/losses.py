@@ -9,7 +9,7 @@ every t), or 1 with ``detection_weighting=False``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -27,6 +27,9 @@ class Batch:
     present: torch.Tensor  # (B,) bool: the prompt's target is in the image
     x0: torch.Tensor  # (B, G) one ground-truth grasp vector per sample (drawn per step)
     anchor: torch.Tensor  # (B, 2) the target's grasp centres' mean, in [-1, 1]
+
+    def to(self, device: torch.device) -> "Batch":
+        return Batch(**{f.name: getattr(self, f.name).to(device, non_blocking=True) for f in fields(self)})
 
 
 def grounding_target(anchor: torch.Tensor, centres: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -67,14 +70,14 @@ def objective_losses(
 
     b = x0.shape[0]
     # L_score: t ~ U[eps, T], x_t ~ p(x_t | x_0); with λ = 1 - α_t it is ‖ε̂ - z‖².
-    t = schedule.eps + torch.rand(b) * (schedule.T - schedule.eps)
+    t = schedule.eps + torch.rand(b, device=x0.device) * (schedule.T - schedule.eps)
     z = torch.randn_like(x0)
     eps_hat = model.score.net(schedule.add_noise(x0, z, t[:, None]), t, y)
     losses["score"] = (eps_hat - z).pow(2).sum(-1).mean()
 
     # L_consistency: i ~ U{1..N-1}; x̂_{t_i} is one Euler step of the PF-ODE with the
     # teacher s_φ from x_{t_{i+1}}; the target f_θ⁻ is an EMA of θ, without gradient.
-    i = torch.randint(0, len(boundaries) - 1, (b,))
+    i = torch.randint(0, len(boundaries) - 1, (b,), device=x0.device)
     t_lo, t_hi = boundaries[i], boundaries[i + 1]
     z = torch.randn_like(x0)
     x_hi = schedule.add_noise(x0, z, t_hi[:, None])

@@ -28,6 +28,10 @@ class Predictor:
         self.text = text
         self.time_points = {int(k): list(v) for k, v in (time_points or {}).items()}
         self.batch_size = batch_size
+        self.device = next(model.parameters()).device  # the inputs follow the model (CPU or a GPU)
+
+    def _in(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).to(self.device)
 
     def points(self, steps: int) -> list[float]:
         return time_points_for(steps, self.time_points, self.model.schedule)
@@ -42,15 +46,15 @@ class Predictor:
             chunk = samples[a : a + self.batch_size]
             images = np.stack([model_image(s.image, size) for s in chunk])
             text, mask = self.text.batch(prompts[a : a + self.batch_size])
-            y, presence, _ = self.model.encoder(torch.from_numpy(normalise(images)), text, mask)
-            ys.append(y.numpy())
-            ps.append(torch.sigmoid(presence).numpy())
+            y, presence, _ = self.model.encoder(self._in(normalise(images)), text.to(self.device), mask.to(self.device))
+            ys.append(y.cpu().numpy())
+            ps.append(torch.sigmoid(presence).cpu().numpy())
         return np.concatenate(ys), np.concatenate(ps)
 
     def _net(self, module):
         def call(x_t: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
-                return module(torch.from_numpy(x_t), torch.from_numpy(t), torch.from_numpy(y)).numpy()
+                return module(self._in(x_t), self._in(t), self._in(y)).cpu().numpy()
 
         return call
 
@@ -63,7 +67,7 @@ class Predictor:
             return ode_sample(self._net(self.model.score), y, steps, self.model.schedule, rng, GRASP_VECTOR_SIZE)
         if sampler == "regression":
             with torch.inference_mode():
-                return self.model.regression(torch.from_numpy(y)).numpy()
+                return self.model.regression(self._in(y)).cpu().numpy()
         raise ValueError(f"unknown sampler {sampler!r}; choose one of {', '.join(SAMPLERS)}")
 
     def predict(

@@ -229,7 +229,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     distributed = world > 1
-    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() and distributed else torch.device("cpu")
+    # A GPU where one is at hand (one per process under torchrun), else the CPU.
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() else torch.device("cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if distributed:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.threads:
@@ -256,11 +259,13 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     val_samples = list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed)) if main_rank else []
 
     draw_p = draw_probabilities(data, cfg.part_balance)
-    model = LLGD(cfg.model, schedule_of(cfg), cfg.objective).to(memory_format=torch.channels_last)
+    model = LLGD(cfg.model, schedule_of(cfg), cfg.objective).to(device, memory_format=torch.channels_last)
     ema = copy.deepcopy(model).eval().requires_grad_(False)  # evaluated and exported
     target = copy.deepcopy(model).eval().requires_grad_(False)  # θ⁻ of L_consistency
     objective = Objective(model, cfg).to(device)
-    net: nn.Module = nn.parallel.DistributedDataParallel(objective) if distributed else objective
+    net: nn.Module = objective
+    if distributed:
+        net = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n_params = sum(p.numel() for p in model.parameters())
     log(f"model: {n_params / 1e6:.2f} M trained parameters, objective {cfg.objective}, {world} process(es)")
@@ -268,7 +273,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     step, elapsed_before = 0, 0.0
     ckpt_path = run / CHECKPOINT
     if resume and ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
         model.load_state_dict(ckpt["model"])
         ema.load_state_dict(ckpt["ema"])
         target.load_state_dict(ckpt["target"])
@@ -302,7 +307,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     def finished() -> bool:
         over_time = time.perf_counter() - start >= budget
         over_steps = bool(cfg.max_steps) and step >= cfg.max_steps
-        flag = torch.tensor(int(over_time or over_steps))
+        flag = torch.tensor(int(over_time or over_steps), device=device)
         if distributed:  # every rank stops at the same step
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
         return bool(flag.item())
@@ -326,7 +331,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         progress = max((time.perf_counter() - start) / budget, step / cfg.max_steps if cfg.max_steps else 0.0)
         for group in optimizer.param_groups:
             group["lr"] = lr_at(cfg, step, progress)
-        batch = make_batch(data, rng.choice(len(data), cfg.batch_size, p=draw_p), rng)
+        batch = make_batch(data, rng.choice(len(data), cfg.batch_size, p=draw_p), rng).to(device)
         losses = net(batch, target)
         loss = total_loss(losses, cfg)
         if not torch.isfinite(loss):
