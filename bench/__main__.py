@@ -79,8 +79,8 @@ def targets(r: dict) -> list[list[object]]:
         rows.append(["8 clients: p99 / p50", "≤ 4", f"{c['p99_over_p50']:.2f}", check(c["p99_over_p50"], 4.0)])
         rows.append(["8 clients: errors", "0", str(errors), "met" if errors == 0 else "**not met**"])
     for f in r["floor"]["rows"]:
-        if f["part"] in ("text", "image+fusion"):
-            rows.append([f"encoder within 2× of its floor: {f['part']}", "≤ 2×", f"{f['measured_over_floor']:.2f}×", check(f["measured_over_floor"], 2.0)])
+        if f["part"] in ("text", "image+fusion", "encoder (text + image+fusion)"):
+            rows.append([f"within 2× of its floor: {f['part']}", "≤ 2×", f"{f['measured_over_floor']:.2f}×", check(f["measured_over_floor"], 2.0)])
     return rows
 
 

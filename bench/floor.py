@@ -122,6 +122,18 @@ def run(bundle_dir: Path, checkpoint: Path, hypotheses: int = 16, repeats: int =
                      "compute_floor_ms": compute_ms, "memory_floor_ms": memory_ms, "floor_ms": floor_ms,
                      "bound": "compute" if compute_ms >= memory_ms else "memory", "measured_ms": measured,
                      "measured_over_floor": measured / floor_ms})
+    # The encoder as the service runs it for a new prompt: text.onnx then encoder.onnx.
+    ids, mask, _ = bundle.tokens([prompt])
+    images = bundle.model_images([image])
+    both = [r for r in rows if r["part"] in ("text", "image+fusion")]
+    gflop, mb = sum(r["gflop"] for r in both), sum(r["weight_mb_read"] for r in both)
+    compute_ms, memory_ms = gflop / rates[1] * 1e3, mb / 1e3 / bw * 1e3
+    measured = timed(lambda: bundle.run_encoder(images, ids, mask), repeats)
+    floor_ms = max(compute_ms, memory_ms)
+    rows.append({"part": "encoder (text + image+fusion)", "gflop": gflop, "weight_mb_read": mb,
+                 "weight_mb_all": sum(r["weight_mb_all"] for r in both), "compute_floor_ms": compute_ms, "memory_floor_ms": memory_ms,
+                 "floor_ms": floor_ms, "bound": "compute" if compute_ms >= memory_ms else "memory", "measured_ms": measured,
+                 "measured_over_floor": measured / floor_ms})
     return {"matmul_gflops": {str(k): v for k, v in rates.items()}, "bandwidth_gbs_1thread": bw, "tokens": tokens,
             "hypotheses": hypotheses, "threads": 1, "rows": rows}
 

@@ -3,6 +3,9 @@ image encoder + fusion, 3 consistency steps for K = 16) in process:
 
 - intra-op threads 1 or 2, spinning on or off: the latency of one stream alone, and the
   throughput and latency of two streams at once (what LLGD_MAX_CONCURRENCY=2 does);
+- batching: the per-request time of the text encoder and of the image encoder + fusion
+  at batch 1, 2, 4 and 8 (different prompts, padded to the longest): what micro-batching
+  concurrent requests through the encoder could gain at best, on one thread;
 - the graph optimised at export and saved (``SessionOptions.optimized_model_filepath``),
   then loaded with optimisation off, against optimising on every load: session creation
   time and run time.
@@ -97,7 +100,16 @@ def run(bundle_dir: Path, hypotheses: int = 16, repeats: int = 40, seconds: floa
         a, b = fresh.run(None, inputs)[0], saved.run(None, inputs)[0]
         info["max_abs_difference"] = float(np.max(np.abs(a - b)))
         loads.append(info)
-    return {"bundle": str(bundle_dir), "hypotheses": hypotheses, "threads_spinning": rows, "saved_optimisation": loads}
+    batching = []
+    for b in (1, 2, 4, 8):
+        prompts = [f"{prompt} ({i})" for i in range(b)]
+        ids, mask, _ = bundle.tokens(prompts)
+        images = bundle.model_images([image] * b)
+        feats = bundle.text_features(ids, mask)
+        batching.append({"batch": b, "text_ms_per_request": timed(lambda: bundle.text_features(ids, mask), repeats) / b,
+                         "image_fusion_ms_per_request": timed(lambda: bundle.run_condition(images, feats, mask), repeats) / b})
+    return {"bundle": str(bundle_dir), "hypotheses": hypotheses, "threads_spinning": rows, "saved_optimisation": loads,
+            "batching": batching}
 
 
 def markdown(result: dict) -> str:
@@ -108,4 +120,6 @@ def markdown(result: dict) -> str:
                "run ms (saved optimised)", "max abs difference"],
               [[r["graph"], r["load_ms_optimise_on_load"], r["load_ms_saved_optimised"], r["run_ms_optimise_on_load"],
                 r["run_ms_saved_optimised"], f"{r['max_abs_difference']:.1e}"] for r in result["saved_optimisation"]])
-    return a + "\n\n" + b
+    c = table(["batch", "text ms per request", "image+fusion ms per request"],
+              [[r["batch"], r["text_ms_per_request"], r["image_fusion_ms_per_request"]] for r in result.get("batching", [])])
+    return a + "\n\n" + c + "\n\n" + b
