@@ -99,8 +99,11 @@ class Gate:
         self.metrics.in_flight.inc()
         try:
             if self.api_key is not None and scope["path"] not in PUBLIC_PATHS and not self._authorized(headers):
+                # A body that follows is never read: the connection closes after the answer,
+                # else the server would go on receiving (and discarding) all of it to keep it alive.
+                extra = {"WWW-Authenticate": "Bearer", **({"Connection": "close"} if _has_body(headers) else {})}
                 await fail("unauthorized", "this service needs an API key: send the header `Authorization: Bearer <key>` "
-                           "with the key the service was started with (LLGD_API_KEY)", {"WWW-Authenticate": "Bearer"})
+                           "with the key the service was started with (LLGD_API_KEY)", extra)
                 return
             try:
                 body = await self._read_body(headers, receive, held)
@@ -172,6 +175,10 @@ class Gate:
         if state["timings"]:
             fields["timings_ms"] = {k: round(v, 3) for k, v in state["timings"].items()}
         ACCESS.info("request", extra={"fields": fields})
+
+
+def _has_body(headers: Headers) -> bool:
+    return headers.get("content-length", "0") != "0" or "transfer-encoding" in headers
 
 
 def _replay(body: bytes, receive: Receive) -> Receive:
