@@ -9,6 +9,7 @@ PIP := $(PY) -m pip
 # range in pyproject.toml is already satisfied and no CUDA build is pulled in.
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
+SOAK_ARGS ?=
 SHEET ?= docs/contact_sheet.png
 MODEL_DIR ?= models/default
 EVAL_JSON ?= $(MODEL_DIR)/evaluation.json
@@ -20,6 +21,7 @@ TRAIN_ARGS ?=
 .PHONY: help install test sheet bench bench-data bench-http lock clean model evaluate bundle serve
 .PHONY: browser
 .PHONY: docker
+.PHONY: soak
 
 help:
 	@echo "make serve       install, build the default bundle if needed, and serve it on LLGD_HOST:LLGD_PORT (127.0.0.1:8000)"
@@ -30,6 +32,7 @@ help:
 	@echo "make bench       the benchmark suite (5 tables, ~5 min): bench/results/*.json and docs/benchmarks.md"
 	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
 	@echo "make bench-http  p50/p90/p99 over HTTP for a 640x480 JPEG at 1, 3 and 10 steps, with the server's stage times"
+	@echo "make soak        5 minutes of steady load on one service: p99 and RSS per window, flat or not (SOAK_ARGS=--minutes 1)"
 	@echo "make model       train the default model from scratch on 2 CPU cores (<= 90 min) into $(RUN_DIR)"
 	@echo "make evaluate    evaluate $(MODEL_DIR)/model.pt on the fixed test splits into EVAL_JSON=$(EVAL_JSON)"
 	@echo "make bundle      export $(MODEL_DIR)/model.pt as an ONNX model bundle into BUNDLE_DIR=$(BUNDLE_DIR)"
@@ -77,6 +80,9 @@ bench-http: install $(BUNDLE_DIR)/manifest.json
 
 bench: install
 	$(PY) -m bench --bundle $(BUNDLE_DIR)
+
+soak: install $(BUNDLE_DIR)/manifest.json
+	$(PY) -m bench.soak --bundle $(BUNDLE_DIR) $(SOAK_ARGS)
 
 bundle: install
 	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR)
