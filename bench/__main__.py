@@ -55,10 +55,13 @@ def targets(r: dict) -> list[list[object]]:
     """The issue's targets against this run's figures."""
     http = {(x["steps"], x["prompt"]): x for x in r["http"]["rows"] if x.get("bundle", "float32") == "float32"}
     rows = []
-    for steps, prompt, limit in ((3, "new", 15.0), (10, "new", 18.0), (3, "seen", 10.0)):
-        x = http.get((steps, prompt))
-        if x:
-            rows.append([f"HTTP p50, {steps} steps, {prompt} prompt", f"≤ {limit:g} ms", f"{x['p50']:.1f} ms", check(x["p50"], limit)])
+    by_bundle = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
+    for bundle in ("float32", "int8"):
+        for steps, prompt, limit in ((3, "new", 15.0), (10, "new", 18.0), (3, "seen", 10.0)):
+            x = by_bundle.get((bundle, steps, prompt))
+            if x:
+                rows.append([f"HTTP p50, {steps} steps, {prompt} prompt ({bundle} bundle)", f"≤ {limit:g} ms", f"{x['p50']:.1f} ms",
+                             check(x["p50"], limit)])
     for d in r["denoise"]["rows"]:
         limit = {1: 0.1, 64: 1.0}.get(d["hypotheses"])
         if limit:
@@ -251,11 +254,12 @@ def main(argv: list[str] | None = None) -> int:
     steps = [
         ("accuracy", lambda: accuracy.run(args.bundle, args.evaluation, requests=10 if q else 40)),
         ("http", lambda: __import__("bench.http_latency", fromlist=["run"]).run(
-            args.bundle, requests=30 if q else 150, also={"int8": int8} if (int8 / "manifest.json").is_file() else None)),
+            args.bundle, requests=30 if q else 120, also={"int8": int8} if (int8 / "manifest.json").is_file() else None,
+            also_steps=(3, 10))),
         ("denoise", lambda: denoise.run(args.bundle, repeats=10 if q else 40)),
         ("engines", lambda: engines.run(args.bundle, int8, args.checkpoint, repeats=15 if q else 60, samples=40 if q else 200)),
         ("tuning", lambda: tuning.run(args.bundle, repeats=15 if q else 40, seconds=2.0 if q else 4.0)),
-        ("concurrency", lambda: concurrency.run(args.bundle, requests=100 if q else 400, seconds=3.0 if q else 8.0)),
+        ("concurrency", lambda: concurrency.run(args.bundle, requests=100 if q else 400, seconds=3.0 if q else 6.0)),
         ("floor", lambda: floor.run(args.bundle, args.checkpoint, repeats=20 if q else 60)),
     ]
     results = {}

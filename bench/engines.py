@@ -17,7 +17,7 @@ import numpy as np
 from .common import median, scene, table
 
 
-def timed(fn, repeats: int, budget_s: float = 3.0) -> float:
+def timed(fn, repeats: int, budget_s: float = 1.5) -> float:
     """Median ms of ``fn()`` over ``repeats`` calls after 3 warm-up calls, or over as many as
     fit in ``budget_s`` (at least 3): a suite stays bounded when something is slow."""
     for _ in range(3):
