@@ -87,6 +87,23 @@ def targets(r: dict) -> list[list[object]]:
     return rows
 
 
+def prose(doc: str, skip_first: bool = False) -> str:
+    """A module docstring as Markdown: wrapped lines joined, list items kept on their own."""
+    paragraphs = doc.strip().split("\n\n")[1 if skip_first else 0:]
+    out = []
+    for para in paragraphs:
+        lines: list[str] = []
+        for line in para.splitlines():
+            text = line.strip()
+            if text.startswith("- ") or not lines:
+                lines.append(text)
+            else:
+                lines[-1] += " " + text
+        out.append("\n".join(lines))
+    text = "\n\n".join(out).replace("``", "`")
+    return text.split(": ", 1)[1] if text.startswith("Table ") else text
+
+
 def findings(r: dict) -> list[str]:
     """The closing note: what the tables say, with their numbers."""
     out = []
@@ -179,30 +196,30 @@ def write_docs(r: dict, meta: dict) -> None:
         "",
         "### The denoise stage, and the merge before and after",
         "",
-        denoise.__doc__.strip().replace("\n", " "),
+        prose(denoise.__doc__),
         "",
         denoise.markdown(r["denoise"]),
         "",
         "## 3. torch eager vs ONNX Runtime, float32 vs int8",
         "",
-        engines.__doc__.strip().split("\n\n", 1)[1].replace("\n", " ") + " Same inputs on both sides, timed interleaved; "
+        prose(engines.__doc__) + " Same inputs on both sides, timed interleaved; "
         "torch and ONNX Runtime get the same thread count.",
         "",
         engines.markdown(r["engines"]),
         "",
-        "int8: the export's `--quantize int8` (dynamic quantization of the MatMul/Gemm weights of `text.onnx` and "
-        f"`encoder.onnx`); success on {r['engines']['float32_vs_int8'][0]['samples'] if r['engines']['float32_vs_int8'] else 0} "
+        "int8: the export's `--quantize int8` (docs/export.md: MiniLM's MatMul/Gemm weights dynamically, the image "
+        f"encoder's convolutions statically, calibrated on training samples); success on {r['engines']['float32_vs_int8'][0]['samples'] if r['engines']['float32_vs_int8'] else 0} "
         "evaluation samples (half per test split) with the same noise, one hypothesis each.",
         "",
         "### ONNX Runtime settings",
         "",
-        tuning.__doc__.strip().split("\n\n", 1)[1].replace("\n", " "),
+        prose(tuning.__doc__),
         "",
         tuning.markdown(r["tuning"]),
         "",
         "## 4. Throughput and latency vs concurrency",
         "",
-        concurrency.__doc__.strip().replace("\n", " ") + f" At most {r['concurrency']['requests_max']} requests or "
+        prose(concurrency.__doc__) + f" At most {r['concurrency']['requests_max']} requests or "
         f"{r['concurrency']['seconds_max']:g} s per level, after 10 warm-up requests. The load generator shares the 2 cores "
         "with the service.",
         "",
@@ -212,7 +229,7 @@ def write_docs(r: dict, meta: dict) -> None:
         "",
         "## 5. The floor",
         "",
-        floor.__doc__.strip().split("\n\n", 1)[1],
+        prose(floor.__doc__),
         "",
         floor.markdown(r["floor"]),
         "",
