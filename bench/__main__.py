@@ -101,7 +101,10 @@ def prose(doc: str, skip_first: bool = False) -> str:
                 lines[-1] += " " + text
         out.append("\n".join(lines))
     text = "\n\n".join(out).replace("``", "`")
-    return text.split(": ", 1)[1] if text.startswith("Table ") else text
+    if text.startswith("Table "):  # the section title says it already
+        text = text.split(": ", 1)[1]
+        text = text[0].upper() + text[1:]
+    return text
 
 
 def findings(r: dict) -> list[str]:

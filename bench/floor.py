@@ -1,4 +1,4 @@
-"""Table 5: the floor. For the text encoder, the image encoder + fusion and one consistency
+"""Table 5: for the text encoder, the image encoder + fusion and one consistency
 step of the default model: the larger of FLOPs / this CPU's matmul rate and weight bytes /
 its memory bandwidth, both measured in the same run, and the measured time over that floor.
 
