@@ -32,16 +32,20 @@ def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
 
     manifest = bundle / "manifest.json"
     int8 = bundle.with_name(bundle.name + "-int8") / "manifest.json"
-    if manifest.is_file() and int8.is_file():
-        m = json.loads(manifest.read_text())
-        if m.get("format_version") == FORMAT_VERSION and m.get("training", {}).get("checkpoint_sha256") == sha256_of(checkpoint):
-            return "up to date"
+    digest = sha256_of(checkpoint)
+
+    def current(path: Path) -> bool:
+        m = json.loads(path.read_text()) if path.is_file() else {}
+        return m.get("format_version") == FORMAT_VERSION and m.get("training", {}).get("checkpoint_sha256") == digest
+
+    if current(manifest) and current(int8):
+        return "up to date with models/default/model.pt (and its int8 sibling)"
     cmd = [sys.executable, "-m", "export", "--checkpoint", str(checkpoint), "--out", str(bundle), "--quantize", "int8"]
     if evaluation.is_file():
         cmd += ["--evaluation", str(evaluation)]
     print("re-exporting:", " ".join(cmd), file=sys.stderr, flush=True)
     subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
-    return "re-exported"
+    return "re-exported from models/default/model.pt at the start of this run"
 
 
 def check(value, limit, less: bool = True) -> str:
