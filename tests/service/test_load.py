@@ -1,8 +1,8 @@
 """Load, overload and shutdown against a real ``python -m service`` process, driven by an
 asyncio httpx client in the test process (the server is its own process).
 
-- Bounded load: 2,000 requests from 32 concurrent clients at the default limits (2
-  computing, 16 waiting). The only failure is 503 ``overloaded`` with ``Retry-After`` once
+- Bounded load: 2,000 requests from 32 concurrent clients, 2 computing and 6 waiting at
+  most (32 clients overflow the queue). The only failure is 503 ``overloaded`` with ``Retry-After`` once
   the queue is full; every accepted request is answered, and correctly (the answer for its
   seed); one in ten clients gives up mid-request, and afterwards no slot, queue place or
   in-flight count is left behind.
@@ -115,8 +115,12 @@ def wait_settled(url: str, timeout: float = 20.0) -> str:
             time.sleep(0.05)
 
 
-def test_bounded_load_sheds_only_with_retry_after_and_answers_every_accepted_request(bundle_dir, tmp_path, png):
-    server = live.start(bundle_dir, tmp_path)  # the default limits: 2 computing, 16 waiting
+def test_bounded_load_sheds_only_with_retry_after_and_answers_every_accepted_request(bundle_dir, tmp_path, encoded,
+                                                                                   picture):
+    png = encoded(picture(48, 32, seed=6), ".jpg")  # small: the clients' own CPU is the limit on a busy machine
+    # 2 computing (the default) and a queue of 6, so that 32 clients overflow it for certain
+    # on a machine where the clients themselves get little CPU
+    server = live.start(bundle_dir, tmp_path, LLGD_MAX_QUEUE="6")
     try:
         expected = references(server.url, png)
         assert len({json.dumps(a["grasps"]) for a in expected.values()}) == len(SEEDS)  # the seeds differ
