@@ -8,7 +8,10 @@ the tests and CI (it takes 5 minutes by default).
 The load is what a fleet of robots sends: ``--clients`` concurrent clients, each posting
 the 640x480 test JPEG back to back; most prompts are from a fixed set of 20 (the text
 cache serves them), one in ten is new (the cache fills to its bound, then evicts), and one
-in a hundred requests is junk (a 400), so the error path runs too. RSS is the server's
+in a hundred requests is junk (a 400), so the error path runs too. The new prompts make the
+text cache grow until it holds ``LLGD_TEXT_CACHE_SIZE`` entries (by design: bounded, then
+flat; at the default 1024 entries of ~18 KB that is ~1 MiB a minute here for 15 minutes);
+``--set text_cache_size=32`` reaches the bound at once and shows the rest flat. RSS is the server's
 VmRSS from /proc. "Flat" means: after the first window (warm-up), RSS grew by less than
 ``--rss-tolerance`` MiB and the last window's p99 is within ``--p99-tolerance`` x the
 second window's.
@@ -108,13 +111,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--rss-tolerance", type=float, default=32.0, help="MiB of RSS growth after warm-up still called flat")
     parser.add_argument("--p99-tolerance", type=float, default=1.5, help="last/first p99 ratio still called flat")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a service setting, e.g. --set text_cache_size=64 (LLGD_TEXT_CACHE_SIZE)")
     args = parser.parse_args()
+    settings = dict(item.split("=", 1) for item in args.set)
 
     _, jpeg, _ = scene()
     busy = training_jobs()
     print(f"soak: {args.minutes} min, {args.clients} clients, 640x480 JPEG, {args.steps} steps, bundle {args.bundle}"
+          + (f", settings {settings}" if settings else "")
           + (f"; NOTE {len(busy)} training job(s) share the CPU" if busy else ""))
-    with service(args.bundle) as server:
+    with service(args.bundle, **settings) as server:
         windows = asyncio.run(soak(server.url, server.process.pid, jpeg, args.minutes, args.clients, args.window,
                                    args.steps))
     result = verdict(windows, args.rss_tolerance, args.p99_tolerance)
