@@ -31,7 +31,8 @@ import numpy as np
 
 from .common import machine, pct, save, scene, service, training_jobs
 
-PROMPTS = [f"grasp the {c} {o}" for c in ("red", "blue", "green", "yellow") for o in ("mug", "cup", "bowl", "box", "bottle")]
+PROMPTS = [f"grasp the {colour} {thing}" for colour in ("red", "blue", "green", "yellow")
+           for thing in ("mug", "cup", "bowl", "box", "bottle")]
 
 
 def rss_mib(pid: int) -> float:
@@ -41,7 +42,8 @@ def rss_mib(pid: int) -> float:
     raise RuntimeError("no VmRSS")
 
 
-async def soak(url: str, pid: int, jpeg: bytes, minutes: float, clients: int, window_s: float, steps: int) -> list[dict]:
+async def soak(url: str, pid: int, jpeg: bytes, minutes: float, clients: int, window_s: float,
+               steps: int) -> list[dict]:
     counter = itertools.count()
     latencies: list[float] = []
     statuses: Counter = Counter()
@@ -106,10 +108,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--bundle", type=Path, default=Path("bundles/default"))
     parser.add_argument("--minutes", type=float, default=5.0)
-    parser.add_argument("--clients", type=int, default=4, help="concurrent clients (the default limits: 2 computing, 16 waiting)")
+    parser.add_argument("--clients", type=int, default=4,
+                        help="concurrent clients (the default limits: 2 computing, 16 waiting)")
     parser.add_argument("--window", type=float, default=15.0, help="seconds per printed window")
     parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--rss-tolerance", type=float, default=32.0, help="MiB of RSS growth after warm-up still called flat")
+    parser.add_argument("--rss-tolerance", type=float, default=32.0,
+                        help="MiB of RSS growth after warm-up still called flat")
     parser.add_argument("--p99-tolerance", type=float, default=1.5, help="last/first p99 ratio still called flat")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="a service setting, e.g. --set text_cache_size=64 (LLGD_TEXT_CACHE_SIZE)")
@@ -136,7 +140,8 @@ def main() -> None:
               f"({result['rss_growth_mib']:+.1f} MiB, slope {result['rss_slope_mib_per_min']:+.2f} MiB/min); "
               f"p99 {result['p99_first_ms']:.1f} -> {result['p99_last_ms']:.1f} ms (x{result['p99_ratio']:.2f}); "
               f"flat: {'yes' if result['flat'] else 'NO'} (tolerances {args.rss_tolerance} MiB, x{args.p99_tolerance})")
-    path = save("soak", {"machine": machine(), "training_jobs": len(busy), "settings": vars(args) | {"bundle": str(args.bundle)},
+    path = save("soak", {"machine": machine(), "training_jobs": len(busy),
+                         "settings": vars(args) | {"bundle": str(args.bundle)},
                          "windows": windows, "totals": dict(total), "verdict": result})
     print(f"wrote {path}")
 

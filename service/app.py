@@ -90,7 +90,8 @@ class Service:
         except Exception as exc:  # the service stays up, not ready, and says why
             # A BundleError names the file; anything else (ONNX Runtime refusing a graph, or the
             # warm-up request failing in one) is said with the stage it happened in.
-            self.error = str(exc) if isinstance(exc, BundleError) else f"{self.phase} failed: {type(exc).__name__}: {exc}"
+            stage = f"{self.phase} failed: {type(exc).__name__}: {exc}"
+            self.error = str(exc) if isinstance(exc, BundleError) else stage
             self.phase = "failed"
             LOG.error("the model bundle could not be loaded; the service will not become ready",
                       exc_info=not isinstance(exc, BundleError),

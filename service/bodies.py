@@ -136,7 +136,8 @@ def _multipart(body: bytes, boundary: bytes | None) -> tuple[bytes, GraspFields]
             raise invalid(f"the field {name!r} is sent twice; send it once")
         if name not in GraspFields.model_fields:  # before decoding it: a misnamed file part is no UTF-8 error
             hint = "; send the image in a part named 'image'" if b"filename" in options else ""
-            raise invalid(f"unknown field {name!r}: the fields are image, prompt, steps, num_grasps, seed, sampler{hint}")
+            raise invalid(f"unknown field {name!r}: the fields are image, prompt, steps, num_grasps, seed, "
+                          f"sampler{hint}")
         try:
             raw[name] = part["data"].decode("utf-8")
         except UnicodeDecodeError:

@@ -254,7 +254,7 @@ def test_no_part_of_a_request_reaches_the_file_system(bundle_dir, tmp_path, enco
         statuses = [r.status_code for r in answers]
         assert statuses == [200, 200, 422, 400, 404, 404, 200], statuses
         time.sleep(0.3)
-        events = [eval(line) for line in events_file.read_text().splitlines()]  # noqa: S307 - our own repr lines
+        events = [eval(line) for line in events_file.read_text().splitlines()]  # our own repr lines
         assert any(e == "open" for _, e, _ in events)  # the hook was live (it saw the start's imports)
         during = [(e, a) for t, e, a in events if t >= since]
         assert not [x for x in during if MARK in repr(x)], [x for x in during if MARK in repr(x)]
