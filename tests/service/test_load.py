@@ -2,10 +2,12 @@
 asyncio httpx client in the test process (the server is its own process).
 
 - Bounded load: 2,000 requests from 32 concurrent clients, 2 computing and 6 waiting at
-  most (32 clients overflow the queue). The only failure is 503 ``overloaded`` with ``Retry-After`` once
-  the queue is full; every accepted request is answered, and correctly (the answer for its
-  seed); one in ten clients gives up mid-request, and afterwards no slot, queue place or
-  in-flight count is left behind.
+  most (32 clients overflow the queue). The only failure is 503 ``overloaded`` with
+  ``Retry-After`` once the queue is full; every accepted request is answered, and correctly
+  (the answer for its seed); one in ten clients gives up mid-request, and afterwards no
+  slot, queue place or in-flight count is left behind. (A starved client can, rarely, send
+  on a keep-alive connection the server has just closed as idle: allowed only for requests
+  the server never received.)
 - Clients that hang up during their upload leave no part of the shared body budget behind.
 - SIGTERM under load: ``/readyz`` turns 503 first while requests are still served (the
   drain), every request the server accepted is answered (no reset), and the process exits
@@ -133,7 +135,6 @@ def test_bounded_load_sheds_only_with_retry_after_and_answers_every_accepted_req
         statuses = Counter(o.status for o in answered)
 
         assert len(outcomes) == REQUESTS
-        assert set(kinds) <= {"answer", "abandoned"}, kinds  # no reset, no refused connection, no timeout
         assert set(statuses) <= {200, 503}, statuses
         assert statuses[200] > REQUESTS // 10 and statuses[503] > 0, statuses  # it was loaded past its queue
         for o in answered:
@@ -151,6 +152,13 @@ def test_bounded_load_sheds_only_with_retry_after_and_answers_every_accepted_req
         assert live.metric(metrics, "llgd_requests_shed_total") >= statuses[503]
         time.sleep(0.2)
         logged = {line["request_id"]: line for line in server.access() if line["request_id"].startswith("load-")}
+        # A transport error is allowed only for a request the server never received: on a
+        # starved client, a pooled keep-alive connection the server has just closed as idle
+        # (uvicorn's 5 s keep-alive timeout) can meet the next request. No accepted request
+        # may see one (that would be a reset), and they must stay rare.
+        unsent = [o for o in outcomes if o.kind not in ("answer", "abandoned")]
+        assert all(f"load-{o.index}" not in logged for o in unsent), unsent
+        assert len(unsent) <= REQUESTS // 200 and {o.kind for o in unsent} <= {"ReadError", "RemoteProtocolError"}, kinds
         for o in answered:  # each answer is the server's logged one (an abandoned request may be logged 499)
             assert logged[f"load-{o.index}"]["status"] == o.status
         with httpx.Client(base_url=server.url, timeout=60) as c:  # and it serves as before
