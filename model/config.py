@@ -58,7 +58,7 @@ class TrainConfig:
     eval_every_minutes: float = 10.0
     checkpoint_every_minutes: float = 5.0
     snapshot_minutes: tuple[int, ...] = ()  # also keep tuned weights model-<m>min.pt at these minutes
-    tune_steps: tuple[int, ...] = (3, 10)  # step counts whose time points are tuned on validation
+    tune_steps: tuple[int, ...] = (3, 10)  # time points are tuned for every count up to the largest
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -128,9 +128,15 @@ def validate(predictor: Predictor, samples: list, steps_list=(1, 3), seed: int =
 
 def tune_time_points(predictor: Predictor, samples: list, steps_list, seeds=(0, 1), log=print) -> dict[int, list[float]]:
     """Greedy choice of each step count's time points on the validation set: T first, then
-    each next point from a grid below the last, keeping the one with the best success
-    (averaged over ``seeds``). Longer schedules extend the best shorter one, so that more
-    steps never do worse on validation than fewer."""
+    each next point from candidates below the last (a fixed geometric grid from 0.9 T to
+    3 eps, a geometric one from the last point down to just above eps, and one just below
+    the last point), keeping the one with the best success averaged over
+    ``seeds``. Longer schedules extend the best shorter one.
+
+    Why the candidate just below the last point: Algorithm 1 re-noises to the marginal at
+    t_i, and near eps that noise (std sqrt(1 - alpha_eps) = 0.01 here) is never removed
+    again, since f(x, eps) = x; a call at a large t instead re-draws from mostly fresh noise
+    with the previous estimate, which is where extra calls pay off for this model."""
     present = [s for s in samples if s.present]
     cond = predictor.condition(present)
     schedule = predictor.model.schedule
@@ -143,18 +149,17 @@ def tune_time_points(predictor: Predictor, samples: list, steps_list, seeds=(0, 
             total += success_rate(is_success(p, s.grasps) for p, s in zip(preds, present))
         return total / len(seeds)
 
-    grid = [float(t) for t in np.geomspace(schedule.T * 0.9, schedule.eps * 3, 24).round(2)]
+    grid = np.geomspace(schedule.T * 0.9, schedule.eps * 3, 24)
     best_points, best = [schedule.T], score([schedule.T])
     chosen: dict[int, list[float]] = {1: best_points}
     log(f"time points: 1 step {best_points}: {best:.3f}")
-    longest = max(steps_list)
-    for steps in range(2, longest + 1):
-        # leave enough smaller grid points for the steps still to come
-        usable = grid[: len(grid) - (longest - steps)]
-        options = [(score(best_points + [t]), t) for t in usable if t < best_points[-1]]
-        value, t = max(options)  # ties: the larger t
+    for steps in range(2, max(steps_list) + 1):
+        last = best_points[-1]
+        candidates = {round(float(t), 2) for t in np.concatenate([grid, np.geomspace(last, schedule.eps * 1.01, 6)])}
+        candidates.add(round(last * 0.995, 2))
+        options = [(score(best_points + [t]), t) for t in sorted(candidates) if schedule.eps < t < last]
+        best, t = max(options)  # ties: the larger t
         best_points = best_points + [t]
-        best = value
         chosen[steps] = best_points
         log(f"time points: {steps} steps {best_points}: {best:.3f}")
     predictor.time_points = dict(chosen)

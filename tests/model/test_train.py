@@ -116,6 +116,19 @@ def test_time_point_tuning_extends_schedules(trained):
         check_time_points(chosen[steps], model.schedule)
 
 
+def test_tune_rewrites_the_time_points_of_a_weights_file(trained, tmp_path):
+    from model.tune import main as tune_main
+
+    weights = tmp_path / "model.pt"
+    weights.write_bytes((trained / WEIGHTS).read_bytes())
+    tune_main(["--checkpoint", str(weights), "--steps", "4", "--val-samples", "20"])
+    model, points, record = load_weights(weights)
+    assert sorted(points) == [1, 2, 3, 4] and record["steps"] == 60
+    for steps in (2, 3, 4):
+        assert points[steps][: steps - 1] == points[steps - 1]
+        check_time_points(points[steps], model.schedule)
+
+
 def test_regression_baseline_trains(tmp_path):
     weights = train(tiny_config(tmp_path, "objective=regression", "max_steps=10"))
     model, time_points, _ = load_weights(weights)
