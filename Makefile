@@ -29,7 +29,7 @@ help:
 	@echo "make test        install, then run the whole test suite (what CI runs)"
 	@echo "make browser     install chromium + chromium-driver with apt-get when missing (root; the demo page's test needs them)"
 	@echo "make sheet       install, then render a contact sheet of the synthetic test set to $(SHEET)"
-	@echo "make bench       the benchmark suite (5 tables, ~5 min): bench/results/*.json and docs/benchmarks.md"
+	@echo "make bench       the benchmark suite (5 tables, ~3 min): bench/results/*.json and docs/benchmarks.md"
 	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
 	@echo "make bench-http  p50/p90/p99 over HTTP for a 640x480 JPEG at 1, 3 and 10 steps, with the server's stage times"
 	@echo "make soak        5 minutes of steady load on one service: p99 and RSS per window, flat or not (SOAK_ARGS=--minutes 1)"

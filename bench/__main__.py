@@ -1,6 +1,6 @@
 """Run the whole benchmark suite and write docs/benchmarks.md.
 
-    .venv/bin/python -m bench            # make bench: every table, about 5 minutes on 2 cores
+    .venv/bin/python -m bench            # make bench: every table, about 3 minutes on 2 idle cores
     .venv/bin/python -m bench --quick    # fewer requests per row, for trying changes
 
 Each table's JSON goes to bench/results/<name>.json; the Markdown (with the machine, the
@@ -145,6 +145,20 @@ def findings(r: dict) -> list[str]:
                    f"{'on' if best_alone['spinning'] else 'off'} ({best_alone['alone_ms']:.1f} ms); for two requests at once, "
                    f"{best_two['threads']} thread(s) with spinning {'on' if best_two['spinning'] else 'off'} "
                    f"({best_two['two_streams_per_s']:.0f} req/s).")
+    if ts and len(ts) == 4:
+        one_off, one_on, two_off, two_on = ts
+        out.append(f"**Defaults kept** (1 intra-op thread per request, spinning off): alone, 2 threads took {two_off['alone_ms']:.1f} ms "
+                   f"against {one_off['alone_ms']:.1f} on 1, and two requests at once ran {two_off['two_streams_per_s']:.0f} req/s on 2 "
+                   f"threads each against {one_off['two_streams_per_s']:.0f} on 1; spinning on changed 1 thread by "
+                   f"{100 * (one_on['alone_ms'] / one_off['alone_ms'] - 1):+.0f}% alone and made 2 threads "
+                   f"{two_off['two_streams_per_s'] / two_on['two_streams_per_s']:.1f}× slower for two streams.")
+    cfgs = r["concurrency"]["configs"]
+    if len(cfgs) == 2:
+        d, w = cfgs[0]["rows"], cfgs[1]["rows"]
+        out.append(f"**Concurrency** (table 4): one request at a time on 2 threads answers one client in {w[0]['p50']:.1f} ms p50 "
+                   f"against {d[0]['p50']:.1f}, but peaks at {max(x['throughput_rps'] for x in w):.0f} req/s against "
+                   f"{max(x['throughput_rps'] for x in d):.0f} for the default. (The async load generator's own cost makes its "
+                   "one-client latency higher than table 2's.)")
     for f in r["floor"]["rows"]:
         out.append(f"**Floor, {f['part']}**: {f['measured_ms']:.2f} ms measured, {f['floor_ms']:.2f} ms floor ({f['bound']}-bound), "
                    f"{f['measured_over_floor']:.1f}×.")
@@ -174,7 +188,7 @@ def write_docs(r: dict, meta: dict) -> None:
         "",
         "## Against the targets",
         "",
-        table(["target (issue 8)", "floor", "this run", ""], targets(r)),
+        table(["target (issue 8)", "target", "this run", ""], targets(r)),
         "",
         "## 1. Accuracy vs steps vs latency",
         "",
