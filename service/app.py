@@ -1,6 +1,6 @@
 """The HTTP API: ``create_app(settings)`` -> a FastAPI app serving one model bundle.
 
-Routes: POST /grasp, GET /healthz, /readyz, /metrics, /v1/model, /docs (see docs/service.md).
+Routes: POST /grasp, GET / (the demo page), /healthz, /readyz, /metrics, /v1/model, /docs (see docs/service.md).
 Startup does not block on the model: the bundle is loaded and warmed up on a thread while
 the server already answers /healthz, and /readyz stays 503 until it is done (and again once
 shutdown begins). Imports ``core`` and ``service`` only: never torch, ``model`` or ``export``.
@@ -213,7 +213,7 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:
         if exc.status_code == 404:
             return answer_error(request, "not_found", f"there is no route {request.scope['path'][:200]!r}; the routes are "
-                                "POST /grasp, GET /healthz, /readyz, /metrics, /v1/model and /docs")
+                                "POST /grasp, GET / (the demo page), /healthz, /readyz, /metrics, /v1/model and /docs")
         if exc.status_code == 405:
             return answer_error(request, "method_not_allowed", f"{request.method} is not allowed on "
                                 f"{request.scope['path'][:200]}; use {(exc.headers or {}).get('Allow', 'another method')}",
