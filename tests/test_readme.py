@@ -200,6 +200,8 @@ def test_the_default_models_numbers_are_those_of_its_evaluation():
     kinds = {r["kind"]: r["success"] for r in evaluation["by_kind"] if r["split"] == "test_unseen"}
     for word, kind in (("templates", "template"), ("combinations", "combination"), ("synonyms", "synonym")):
         assert f"held-out {word} {percent(kinds[kind])}" in " ".join(text.split()), kind
+    regression = summary[("regression", None)]
+    assert f"{percent(regression['seen'])} / {percent(regression['unseen'])}" in text, regression
     parts = {r["part"]: r["success"] for r in evaluation["by_part"] if r["split"] == "test_unseen"}
     weakest = min(parts, key=parts.get)
     assert weakest == "cap" and f"cap ({percent(parts['cap'])})" in text, (weakest, parts)
