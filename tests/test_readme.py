@@ -42,7 +42,7 @@ TINY = [
 ]
 # make, with the install step taken as done: the test runs inside the installed .venv, and
 # a pip install in the middle of a test would be slow and touch the shared environment.
-MAKE = ["make", "-o", "install", "-o", ".venv/.installed"]
+MAKE = ["make", "--no-print-directory", "-o", "install", "-o", ".venv/.installed"]  # no "Entering directory" lines under a parent make
 
 SCENE = ".venv/bin/python -c \"import cv2; from model.data.synthetic import SyntheticDataset as D; s = D('test_unseen', 30)[12]; cv2.imwrite('scene.png', cv2.cvtColor(s.image, cv2.COLOR_RGB2BGR))\""
 CURL = 'curl -F image=@scene.png -F prompt="grasp the purple ball please" -F num_grasps=3 -F seed=3 localhost:8000/grasp'
