@@ -1,7 +1,7 @@
 """Helpers for the tests that drive a real ``python -m service`` process (bad input, fuzzing,
 load, faults, security). Not a test module: each of those files loads it by its path (see
 their first lines), because test modules are imported with --import-mode=importlib and
-cannot import one another (tests/service/test_server.py has its own copy of the basics).
+cannot import one another.
 
 Only the standard library and httpx: what a client of the service would have.
 """
@@ -17,7 +17,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -38,6 +38,7 @@ class Server:
     url: str
     port: int
     log: Path
+    seen: list[tuple[str, int]] = field(default_factory=list)  # (route, status) while starting
 
     def lines(self) -> list[dict]:
         out = []
@@ -101,7 +102,9 @@ def start(bundle_dir: Path, tmp: Path, argv: list[str] | None = None, cwd: Path 
         while time.monotonic() < deadline:
             assert server.proc.poll() is None, server.log.read_text()[-3000:]
             try:
-                if client.get("/readyz").status_code == 200:
+                ready = client.get("/readyz")
+                server.seen += [("/readyz", ready.status_code), ("/healthz", client.get("/healthz").status_code)]
+                if ready.status_code == 200:
                     return server
             except httpx.TransportError:
                 pass  # not listening yet

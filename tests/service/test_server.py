@@ -6,85 +6,24 @@ and SIGTERM with requests in flight."""
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import json
-import os
-import select
 import signal
 import socket
-import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 import pytest
 
-ROOT = Path(__file__).parents[2]
-PROMPT = "grasp the red mug by its handle"
+_spec = importlib.util.spec_from_file_location("llgd_service_live", Path(__file__).with_name("live.py"))
+live = sys.modules.setdefault("llgd_service_live", importlib.util.module_from_spec(_spec))
+_spec.loader.exec_module(live)
+PROMPT, start, stop, multipart, without_timing, raw_exchange = (
+    live.PROMPT, live.start, live.stop, live.multipart, live.without_timing, live.raw_exchange)
+
 pytestmark = pytest.mark.slow
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@dataclass
-class Server:
-    proc: subprocess.Popen
-    url: str
-    port: int
-    log: Path
-    seen: list[tuple[str, int]] = field(default_factory=list)  # (route, status) while starting
-
-    def lines(self) -> list[dict]:
-        out = []
-        for line in self.log.read_text().splitlines():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                pass
-        return out
-
-
-def start(bundle_dir: Path, tmp: Path, **env: str) -> Server:
-    port = free_port()
-    values = {"LLGD_BUNDLE_DIR": str(bundle_dir), "LLGD_HOST": "127.0.0.1", "LLGD_PORT": str(port),
-              "LLGD_MIN_PRESENCE": "0", "LLGD_HYPOTHESES": "8", "LLGD_THREADS": "1", "LLGD_DRAIN_SECONDS": "0.3"}
-    values.update(env)
-    base = {k: v for k, v in os.environ.items() if not k.startswith("LLGD_")}
-    log = tmp / f"server-{port}.log"
-    with open(log, "w") as sink:  # the child keeps its own copy of the descriptor
-        proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=base | values,
-                                stdout=subprocess.DEVNULL, stderr=sink)
-    server = Server(proc, f"http://127.0.0.1:{port}", port, log)
-    deadline = time.monotonic() + 120
-    with httpx.Client(base_url=server.url, timeout=5) as client:
-        while time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()[-3000:]
-            try:
-                ready = client.get("/readyz")
-                server.seen += [("/readyz", ready.status_code), ("/healthz", client.get("/healthz").status_code)]
-                if ready.status_code == 200:
-                    return server
-            except httpx.TransportError:
-                pass  # not listening yet
-            time.sleep(0.01)
-    stop(server)
-    raise AssertionError("the service did not become ready:\n" + log.read_text()[-3000:])
-
-
-def stop(server: Server) -> int:
-    if server.proc.poll() is None:
-        server.proc.send_signal(signal.SIGTERM)
-        try:
-            server.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            server.proc.kill()
-            server.proc.wait()
-    return server.proc.returncode
 
 
 @pytest.fixture(scope="module")
@@ -92,15 +31,6 @@ def server(bundle_dir, tmp_path_factory):
     s = start(bundle_dir, tmp_path_factory.mktemp("server"), LLGD_MAX_UPLOAD_BYTES=str(1024 * 1024))
     yield s
     stop(s)
-
-
-def multipart(png: bytes, **fields) -> dict:
-    return {"files": {"image": ("photo.png", png, "image/png")},
-            "data": {k: str(v) for k, v in {"prompt": PROMPT, **fields}.items()}}
-
-
-def without_timing(answer: dict) -> dict:
-    return {k: v for k, v in answer.items() if k != "timing_ms"}
 
 
 def test_readiness_is_503_until_warmed_up_while_alive(server):
@@ -145,32 +75,6 @@ def test_errors_over_http(server, png):
             assert r.status_code == status and r.json()["error"]["code"] == code, r.text
             assert r.json()["error"]["request_id"] == r.headers["x-request-id"] and "total;dur=" in r.headers["server-timing"]
         assert c.get("/readyz").status_code == 200  # still ready after all of it
-
-
-def raw_exchange(port: int, head: bytes, chunks: list[bytes] = (), pause: float = 0.0) -> tuple[bytes, int]:
-    """Send ``head`` then ``chunks`` (``pause`` s apart) until the server answers; (answer, chunks sent)."""
-    sent = 0
-    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
-        sock.sendall(head)
-        for chunk in chunks:
-            if select.select([sock], [], [], 0)[0]:
-                break  # the answer came before the whole body
-            try:
-                sock.sendall(chunk)
-            except (BrokenPipeError, ConnectionResetError):
-                break
-            sent += 1
-            time.sleep(pause)
-        answer = b""
-        try:
-            while b"\r\n\r\n" not in answer or len(answer) < answer.index(b"\r\n\r\n") + 10:
-                data = sock.recv(65536)
-                if not data:
-                    break
-                answer += data
-        except ConnectionResetError:
-            pass
-    return answer, sent
 
 
 def test_a_declared_oversized_body_is_refused_before_it_is_sent(server):
