@@ -501,7 +501,7 @@ class TestInputTransformProperties:
 
 # --------------------------------------------------------------------------- InputTransform.apply
 
-cv2 = pytest.importorskip("cv2")
+cv2 = pytest.importorskip("cv2", reason="InputTransform.apply resizes with OpenCV, which comes with the serve extra; core itself does not need it")
 
 # (image_size, input_size, mode): shrinking, enlarging, rounding that makes sx != sy,
 # portrait, and a stretch that shrinks one axis and enlarges the other

@@ -21,7 +21,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-schemathesis = pytest.importorskip("schemathesis")  # the dev extra
+schemathesis = pytest.importorskip("schemathesis", reason="schemathesis comes with the dev extra (make install)")
 from hypothesis import HealthCheck, settings  # noqa: E402
 from schemathesis import checks  # noqa: E402
 
