@@ -37,7 +37,8 @@ def pairwise_merge(grasps, num_grasps):
 
 def run(bundle_dir: Path, hypotheses=(1, 16, 64), steps_list=(1, 3, 10), repeats: int = 30) -> dict:
     from service.engine import Engine
-    from service.merge import merge
+    from core.grasp import grasps_of
+    from service.merge import merge, merge_rects
     from service.runtime import Bundle
 
     image, _, prompt = scene()
@@ -52,9 +53,9 @@ def run(bundle_dir: Path, hypotheses=(1, 16, 64), steps_list=(1, 3, 10), repeats
             times, sample_times = [], []
             for i in range(repeats + 3):
                 t = time.perf_counter()
-                grasps = engine.hypotheses_in_image(condition, "consistency", steps, i, size)
+                rects = engine.hypotheses_in_image(condition, "consistency", steps, i, size)
                 t1 = time.perf_counter()
-                merge(grasps, 1)
+                merge_rects(rects, 1)
                 if i >= 3:
                     times.append((time.perf_counter() - t) * 1e3)
                     sample_times.append((t1 - t) * 1e3)
@@ -62,8 +63,7 @@ def run(bundle_dir: Path, hypotheses=(1, 16, 64), steps_list=(1, 3, 10), repeats
         xs = np.array(steps_list, float)
         slope = float(np.polyfit(xs, [per_steps[s]["denoise_ms"] for s in steps_list], 1)[0])
         rows.append({"hypotheses": k, "by_steps": {str(s): v for s, v in per_steps.items()}, "per_step_ms": slope})
-        grasps = engine.hypotheses_in_image(condition, "consistency", 3, 0, size)
-        old = new = []
+        grasps = grasps_of(engine.hypotheses_in_image(condition, "consistency", 3, 0, size))
         old = [_time(lambda: pairwise_merge(grasps, 1)) for _ in range(max(3, repeats // (1 + k // 8)))]
         new = [_time(lambda: merge(grasps, 1)) for _ in range(repeats)]
         same = pairwise_merge(grasps, 64) == [(r.grasp, r.score, r.members) for r in merge(grasps, 64)]

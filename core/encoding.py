@@ -13,7 +13,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from .grasp import Grasp
+from .grasp import Grasp, as_array, grasps_of, normalize_angles, transform_rects
 
 GRASP_VECTOR_SIZE = 6
 
@@ -53,9 +53,14 @@ class GraspEncoding:
         return out
 
     def decode(self, vectors: np.ndarray, image_size: tuple[int, int]) -> list[Grasp]:
-        """Grasps from (N, 6) vectors; the angle vector need not be of unit length (the
-        model's output is not). Sizes are kept in [min_size, 4 image sides]: the cap tames
-        exp of a wild output, the floor keeps a very negative one from underflowing to 0."""
+        """Grasps from (N, 6) vectors (``decode_rects``)."""
+        return grasps_of(self.decode_rects(vectors, image_size))
+
+    def decode_rects(self, vectors: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+        """(N, 5) rectangles ``x, y, width, height, angle`` from (N, 6) vectors; the angle
+        vector need not be of unit length (the model's output is not). Sizes are kept in
+        [min_size, 4 image sides]: the cap tames exp of a wild output, the floor keeps a
+        very negative one from underflowing to 0."""
         v = np.asarray(vectors, dtype=np.float64).reshape(-1, GRASP_VECTOR_SIZE)
         w_img, h_img = image_size
         side = max(w_img, h_img)
@@ -64,8 +69,8 @@ class GraspEncoding:
         log_lo, log_hi = math.log(self.min_size / side), math.log(4.0)
         w = np.exp(np.clip(v[:, 2] * self.log_size_std + self.log_size_mean, log_lo, log_hi)) * side
         h = np.exp(np.clip(v[:, 3] * self.log_size_std + self.log_size_mean, log_lo, log_hi)) * side
-        angle = np.degrees(np.arctan2(v[:, 5], v[:, 4])) * 0.5
-        return [Grasp(*row) for row in zip(x, y, w, h, angle)]
+        angle = normalize_angles(np.degrees(np.arctan2(v[:, 5], v[:, 4])) * 0.5)
+        return np.column_stack([x, y, w, h, angle])
 
 
 ResizeMode = Literal["letterbox", "resize"]
@@ -124,9 +129,13 @@ class InputTransform:
 
     def to_image(self, grasp: Grasp) -> Grasp:
         """A grasp in model-input pixels -> the same grasp in original-image pixels."""
+        return grasps_of(self.to_image_rects(as_array([grasp])))[0]
+
+    def to_image_rects(self, rects: np.ndarray) -> np.ndarray:
+        """``to_image`` of (N, 5) rectangles."""
         sx, sy = self.scale
         ox, oy = self.offset
-        return grasp.transformed(np.diag([1.0 / sx, 1.0 / sy]), (-ox / sx, -oy / sy))
+        return transform_rects(rects, np.diag([1.0 / sx, 1.0 / sy]), (-ox / sx, -oy / sy))
 
     def pixel_matrix(self) -> np.ndarray:
         """2x3 matrix for ``cv2.warpAffine`` (which works in pixel-index coordinates, pixel

@@ -88,24 +88,9 @@ class Grasp:
         non-uniform scale maps them to parallelograms; then the opening vector ``width * u``
         is mapped exactly (so the angle and opening follow the image) and the height keeps
         the parallelogram's area. That rule is its own inverse: mapping by ``matrix`` and
-        then by its inverse gives the original grasp back.
+        then by its inverse gives the original grasp back. (``transform_rects`` on one row.)
         """
-        m = np.asarray(matrix, dtype=float).reshape(2, 2)
-        det = abs(float(np.linalg.det(m)))
-        if det == 0.0:
-            raise ValueError("cannot map a grasp through a singular matrix")
-        u, _ = self.axes
-        center = m @ np.array([self.x, self.y]) + np.asarray(offset, dtype=float)
-        mu = m @ u
-        stretch = float(np.hypot(mu[0], mu[1]))
-        angle = math.degrees(math.atan2(-mu[1], mu[0]))  # minus: y points down
-        return Grasp(
-            x=center[0],
-            y=center[1],
-            width=self.width * stretch,
-            height=self.height * det / stretch,
-            angle=angle,
-        )
+        return Grasp(*transform_rects(as_array([self]), matrix, offset)[0])
 
 
 def _polygon_area(poly: np.ndarray) -> float:
@@ -204,6 +189,33 @@ _INSIDE_TOLERANCE = 1e-9  # pixels: a corner on the other's border counts as ins
 def as_array(grasps: Sequence[Grasp]) -> np.ndarray:
     """(N, 5) float64 rows ``x, y, width, height, angle`` of ``grasps``."""
     return np.array([(g.x, g.y, g.width, g.height, g.angle) for g in grasps], dtype=np.float64).reshape(-1, 5)
+
+
+def grasps_of(rects: np.ndarray) -> list[Grasp]:
+    """``Grasp``s of (N, 5) rows: ``as_array``'s inverse."""
+    return [Grasp(*row) for row in np.asarray(rects, np.float64).reshape(-1, 5).tolist()]
+
+
+def normalize_angles(angles: np.ndarray) -> np.ndarray:
+    """``normalize_angle`` of an array of degrees: folded into (-90, 90]."""
+    a = np.fmod(np.asarray(angles, np.float64), 180.0)
+    return np.where(a <= -90.0, a + 180.0, np.where(a > 90.0, a - 180.0, a))
+
+
+def transform_rects(rects: np.ndarray, matrix: np.ndarray, offset: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
+    """(N, 5) rectangles under the affine map p -> matrix @ p + offset, by
+    ``Grasp.transformed``'s rule (written here once, for arrays)."""
+    m = np.asarray(matrix, dtype=np.float64).reshape(2, 2)
+    det = abs(float(np.linalg.det(m)))
+    if det == 0.0:
+        raise ValueError("cannot map a grasp through a singular matrix")
+    rects = np.asarray(rects, np.float64).reshape(-1, 5)
+    r = np.radians(rects[:, 4])
+    mu = np.stack([np.cos(r), -np.sin(r)], 1) @ m.T  # the opening direction u, mapped
+    stretch = np.hypot(mu[:, 0], mu[:, 1])
+    centre = rects[:, :2] @ m.T + np.asarray(offset, dtype=np.float64)
+    angle = np.degrees(np.arctan2(-mu[:, 1], mu[:, 0]))  # minus: y points down
+    return np.column_stack([centre, rects[:, 2] * stretch, rects[:, 3] * det / stretch, normalize_angles(angle)])
 
 
 def corners_array(rects: np.ndarray) -> np.ndarray:

@@ -3,14 +3,16 @@
 Synchronous and CPU-bound: the app runs it on its worker threads, never on the event
 loop. The stages are those of DESIGN.md's "One request, as data":
 
-    decode      bytes -> RGB image (size limits, see imaging)
+    decode      bytes -> RGB image (size limits, see imaging); a JPEG larger than the
+                model needs is decoded at 1/2, 1/4 or 1/8 scale, and the rectangles are
+                scaled back to the original frame
     preprocess  letterbox/resize + normalise as the manifest says; tokenize the prompt
     encode      text.onnx -> token features, or the text cache's copy for a prompt seen
                 before (the text encoder is frozen); then encoder.onnx once -> condition
                 (1, D) and presence
     denoise     K = LLGD_HYPOTHESES noise draws in ONE batch: the condition repeated K
                 times, Algorithm 1 (or the teacher ODE) -> (K, 6) vectors -> rectangles in
-                the original image -> merged and ranked (see merge)
+                the original image -> merged and ranked (see merge), all as arrays
 
 Below ``min_presence`` nothing is denoised: the answer is "not found", with no grasps.
 """
@@ -23,10 +25,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from core.grasp import Grasp
-
 from . import imaging
-from .merge import Ranked, merge
+from .merge import Ranked, merge_rects
 from .runtime import Bundle
 from .text_cache import TextCache
 
@@ -42,12 +42,14 @@ class Answer:
     text_cached: bool = False  # the prompt's text features came from the cache
 
 
-def inside(g: Grasp, width: int, height: int) -> Grasp:
-    """The grasp with its centre moved into the image (a letterboxed model can place one in
-    the padding); the size and angle are kept, the rectangle may reach past the border as
-    ground-truth labels do."""
-    x, y = min(max(g.x, 0.0), float(width)), min(max(g.y, 0.0), float(height))
-    return g if (x, y) == (g.x, g.y) else Grasp(x, y, g.width, g.height, g.angle)
+def inside(rects: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(K, 5) rectangle rows with each centre moved into the image (a letterboxed model can
+    place one in the padding); sizes and angles are kept, a rectangle may reach past the
+    border as ground-truth labels do."""
+    out = rects.copy()
+    np.clip(out[:, 0], 0.0, float(width), out=out[:, 0])
+    np.clip(out[:, 1], 0.0, float(height), out=out[:, 1])
+    return out
 
 
 class Engine:
@@ -67,7 +69,8 @@ class Engine:
         b, clock = self.bundle, time.perf_counter
         ms: dict[str, float] = {}
         t = clock()
-        rgb = imaging.decode(data, self.max_pixels)  # (H, W, 3) uint8
+        # (h, w, 3) uint8, the original at 1 / factor: no larger than the model input needs
+        rgb, factor = imaging.decode_scaled(data, self.max_pixels, lambda w, h: b.transform((w, h)).resized_size)
         h, w = rgb.shape[:2]
         ms["decode"] = (clock() - t) * 1e3
 
@@ -87,17 +90,22 @@ class Engine:
         ranked: list[Ranked] = []
         found = p >= self.min_presence
         if found:
-            ranked = merge(self.hypotheses_in_image(condition, sampler, steps, seed, (w, h)), num_grasps)
+            ranked = merge_rects(self.hypotheses_in_image(condition, sampler, steps, seed, (w, h), factor), num_grasps)
         ms["denoise"] = (clock() - t) * 1e3
-        return Answer(p, found, ranked, (w, h), truncated[0], ms, cached)
+        return Answer(p, found, ranked, (w * factor, h * factor), truncated[0], ms, cached)
 
     def hypotheses_in_image(self, condition: np.ndarray, sampler: str, steps: int, seed: int,
-                            image_size: tuple[int, int]) -> list[Grasp]:
-        """K sampled rectangles in the original image, in sampling order (the seed fixes it)."""
+                            image_size: tuple[int, int], factor: int = 1) -> np.ndarray:
+        """(K, 5) sampled rectangles in the original image, in sampling order (the seed fixes
+        it); ``image_size`` is the decoded image's, 1 / ``factor`` of the original's."""
         batch = np.repeat(condition, self.hypotheses, axis=0)  # (K, D): one noise draw per row
         vectors = self.bundle.sample(batch, sampler, steps, np.random.default_rng(seed))  # (K, 6)
         vectors = vectors[np.isfinite(vectors).all(axis=1)]  # a diverged draw is dropped, not a 500
-        return [inside(g, *image_size) for g in self.bundle.to_image(vectors, image_size)]
+        rects = self.bundle.rects_in_image(vectors, image_size)
+        if factor != 1:  # pixel i of the decoded image is pixels [factor i, factor (i + 1)) of the original
+            rects[:, :4] *= factor
+        w, h = image_size
+        return inside(rects, w * factor, h * factor)
 
     def warm_up(self, steps: int) -> None:
         """One real request through every network (encoder, consistency, score), so the first

@@ -9,11 +9,17 @@ HDR, ...), so that only the decoders we name face the network.
 The pixel count is read from the header BEFORE anything is decoded, so a small file that
 claims 50,000 x 50,000 pixels costs microseconds, not gigabytes (``image_too_large``).
 Decoding is ``cv2.imdecode(IMREAD_COLOR)``: it applies the EXIF orientation and turns
-grayscale, alpha, palette, CMYK and 16-bit images into 8-bit BGR; we then flip to RGB.
+grayscale, alpha, palette, CMYK and 16-bit images into 8-bit BGR; we then convert to RGB.
 The answer's pixel frame is that of the decoded (EXIF-rotated) image.
+
+A JPEG much larger than the model input is decoded at 1/2, 1/4 or 1/8 of its size
+(``decode_scaled``): libjpeg scales in the DCT, so the decoder never makes the pixels the
+model input would average away. A 640x480 photo for a 128-pixel model decodes at 160x120.
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -157,15 +163,43 @@ def check_pixels(width: int, height: int, max_pixels: int) -> None:
         )
 
 
+# libjpeg's DCT scalings that OpenCV exposes, largest first
+_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+
+Needs = Callable[[int, int], tuple[int, int]]  # (W, H) of the image -> the (w, h) its consumer resizes it to
+
+
+def reduction(fmt: str, width: int, height: int, needs: Needs | None) -> tuple[int, int]:
+    """(factor, OpenCV flag) to decode at: the largest JPEG scaling that divides both sides
+    (so the scaled frame is the original one divided exactly, and a rectangle maps back by
+    one factor) and keeps each side at least what ``needs`` resizes it to (so the consumer
+    still only shrinks). (1, IMREAD_COLOR) otherwise. Both tests read the same whatever the
+    EXIF orientation, which may swap the sides after this header was read."""
+    if fmt == "JPEG" and needs is not None:
+        need_w, need_h = needs(width, height)
+        for factor, flag in _REDUCED:
+            if width % factor == 0 and height % factor == 0 and width // factor >= need_w and height // factor >= need_h:
+                return factor, flag
+    return 1, cv2.IMREAD_COLOR
+
+
 def decode(data: bytes, max_pixels: int) -> np.ndarray:
     """(H, W, 3) uint8 RGB from encoded bytes, or ``ApiError`` (invalid_image / image_too_large)."""
+    return decode_scaled(data, max_pixels, None)[0]
+
+
+def decode_scaled(data: bytes, max_pixels: int, needs: Needs | None) -> tuple[np.ndarray, int]:
+    """(RGB image, factor): the image decoded at 1 / ``factor`` of its size in each axis
+    (``reduction``), so pixel (i, j) of it covers pixels [factor i, factor (i + 1)) of the
+    original; or ``ApiError`` (invalid_image / image_too_large)."""
     fmt, width, height = header_size(data)
     check_pixels(width, height, max_pixels)
+    factor, flag = reduction(fmt, width, height, needs)
     try:
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     except cv2.error as exc:  # a decoder that raises instead of returning None
         raise _invalid(f"could not be decoded as {fmt} ({str(exc).strip().splitlines()[-1][:200]})") from None
     if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.size == 0:
         raise _invalid(f"could not be decoded as {fmt} (corrupt or truncated data)")
     check_pixels(bgr.shape[1], bgr.shape[0], max_pixels)  # a GIF frame may exceed its screen size
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), factor  # 25x faster than a reversed-axis copy

@@ -87,14 +87,28 @@ def representative(grasps: Sequence[Grasp], members: list[int]) -> int:
     return _representative(agreement(as_array(grasps)), list(members))
 
 
-def merge(grasps: Sequence[Grasp], num_grasps: int) -> list[Ranked]:
-    """The best ``num_grasps`` merged grasps of the K = len(grasps) hypotheses."""
-    k = len(grasps)
+def ranked_members(rects: np.ndarray, num_grasps: int) -> list[tuple[int, int]]:
+    """(representative's row, cluster size) of the best ``num_grasps`` clusters of (K, 5)
+    rectangles, best first: the rule above, on arrays."""
+    k = len(rects)
     if k == 0 or num_grasps < 1:
         return []
     if k == 1:
-        return [Ranked(grasps[0], 1.0, 1)]  # the whole rule for one hypothesis, without numpy's overhead
-    agrees = agreement(as_array(grasps))
+        return [(0, 1)]  # the whole rule for one hypothesis, without numpy's overhead
+    agrees = agreement(rects)
     clusters = _cluster(agrees)
     clusters.sort(key=len, reverse=True)  # stable: earlier-formed first on a tie
-    return [Ranked(grasps[_representative(agrees, c)], len(c) / k, len(c)) for c in clusters[:num_grasps]]
+    return [(_representative(agrees, c), len(c)) for c in clusters[:num_grasps]]
+
+
+def merge(grasps: Sequence[Grasp], num_grasps: int) -> list[Ranked]:
+    """The best ``num_grasps`` merged grasps of the K = len(grasps) hypotheses."""
+    k = len(grasps)
+    return [Ranked(grasps[i], n / k, n) for i, n in ranked_members(as_array(grasps), num_grasps)]
+
+
+def merge_rects(rects: np.ndarray, num_grasps: int) -> list[Ranked]:
+    """``merge`` of (K, 5) rectangle rows (``core.grasp.as_array``): only the answers become
+    ``Grasp`` objects."""
+    k = len(rects)
+    return [Ranked(Grasp(*rects[i].tolist()), n / k, n) for i, n in ranked_members(rects, num_grasps)]

@@ -10,7 +10,7 @@ from typing import Sequence
 import numpy as np
 
 from core.encoding import InputTransform, normalise_images
-from core.grasp import Grasp
+from core.grasp import Grasp, grasps_of
 from core.manifest import Manifest, load_manifest
 from core.sampler import consistency_sample, ode_sample, time_points_for
 
@@ -124,6 +124,9 @@ class Bundle:
 
     def to_image(self, vectors: np.ndarray, image_size: tuple[int, int]) -> list[Grasp]:
         """Grasps in the original image's pixels from (K, G) model vectors."""
+        return grasps_of(self.rects_in_image(vectors, image_size))
+
+    def rects_in_image(self, vectors: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+        """``to_image`` as (K, 5) rectangle rows (``core.grasp.as_array``)."""
         s = self.manifest.preprocess.input_size
-        tf = self.transform(image_size)
-        return [tf.to_image(g) for g in self.encoding.decode(vectors, (s, s))]
+        return self.transform(image_size).to_image_rects(self.encoding.decode_rects(vectors, (s, s)))

@@ -8,6 +8,7 @@ import base64
 import json
 import time
 
+import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -18,8 +19,8 @@ from service.admission import Admission
 from service.app import create_app
 from service.engine import inside
 from service.errors import ApiError
-from service.imaging import decode
-from service.merge import merge
+from service.imaging import decode, decode_scaled
+from service.merge import merge_rects
 from service.metrics import Metrics
 from service.settings import Settings
 
@@ -117,7 +118,25 @@ def test_rectangles_are_in_the_original_non_square_frame(client, bundle, encoded
     rgb = decode(image, 25_000_000)
     condition = bundle.encode([rgb], [PROMPT]).condition
     vectors = bundle.sample(np.repeat(condition, 8, axis=0), "consistency", 3, np.random.default_rng(5))
-    expected = merge([inside(g, width, height) for g in bundle.to_image(vectors, (width, height))], 8)
+    expected = merge_rects(inside(bundle.rects_in_image(vectors, (width, height)), width, height), 8)
+    got = [(g["x"], g["y"], g["width"], g["height"], g["angle"], g["score"]) for g in a["grasps"]]
+    assert got == [(r.grasp.x, r.grasp.y, r.grasp.width, r.grasp.height, r.grasp.angle, r.score) for r in expected]
+
+
+def test_a_photo_sized_jpeg_is_decoded_small_and_answered_in_its_own_pixels(client, bundle, encoded, picture):
+    """640x480 decodes at 1/2, 1/4 or 1/8 (imaging.decode_scaled: 1/4 for the default model's
+    128 pixels); the answer is that computation with every rectangle scaled back, in the
+    640x480 frame."""
+    image = encoded(cv2.resize(picture(160, 120, seed=3), (640, 480), interpolation=cv2.INTER_NEAREST), ".jpg")
+    a = post(client, image, seed=5, num_grasps=8).json()
+    assert a["image"] == {"width": 640, "height": 480}
+    rgb, factor = decode_scaled(image, 25_000_000, lambda w, h: bundle.transform((w, h)).resized_size)
+    assert factor > 1 and rgb.shape == (480 // factor, 640 // factor, 3)
+    condition = bundle.encode([rgb], [PROMPT]).condition
+    vectors = bundle.sample(np.repeat(condition, 8, axis=0), "consistency", 3, np.random.default_rng(5))
+    rects = bundle.rects_in_image(vectors, (640 // factor, 480 // factor))
+    rects[:, :4] *= factor
+    expected = merge_rects(inside(rects, 640, 480), 8)
     got = [(g["x"], g["y"], g["width"], g["height"], g["angle"], g["score"]) for g in a["grasps"]]
     assert got == [(r.grasp.x, r.grasp.y, r.grasp.width, r.grasp.height, r.grasp.angle, r.score) for r in expected]
 

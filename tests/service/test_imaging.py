@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from service.errors import ApiError
-from service.imaging import decode, header_size, sniff
+from service.imaging import decode, decode_scaled, header_size, reduction, sniff
 
 MP = 25_000_000
 
@@ -206,3 +206,53 @@ def test_cmyk_jpeg_animated_gif_and_extended_webp():
     for data, size in ((animated, (30, 20)), (alpha, (40, 30))):
         assert data[12:16] == b"VP8X" and header_size(data) == ("WebP", *size)
         assert decode(data, MP).shape == (size[1], size[0], 3)
+
+
+# --- JPEGs decoded at the scale the model needs -------------------------------------------
+
+def letterbox_128(w: int, h: int) -> tuple[int, int]:
+    s = min(128 / w, 128 / h)
+    return round(w * s), round(h * s)
+
+
+@pytest.mark.parametrize("size, factor", [
+    ((640, 480), 4),  # 160x120 still covers the 128x96 the model resizes it to
+    ((1920, 1080), 8),  # 240x135 >= 128x72
+    ((1280, 720), 8),
+    ((256, 192), 2),
+    ((200, 150), 1),  # half would be 100 wide, less than the 128 it is resized to
+    ((644, 484), 4),
+    ((642, 480), 2),  # 642 is not a multiple of 4: the frame would not divide exactly
+    ((641, 480), 1),
+])
+def test_a_large_jpeg_decodes_at_the_largest_exact_scale_that_still_covers_the_model_input(size, factor):
+    w, h = size
+    rgb, got = decode_scaled(enc(bgr(w, h), ".jpg"), MP, letterbox_128)
+    assert got == factor and rgb.shape == (h // factor, w // factor, 3)
+
+
+def test_only_jpegs_are_scaled_and_only_when_asked():
+    assert decode_scaled(enc(bgr(640, 480), ".png"), MP, letterbox_128)[1] == 1
+    assert decode_scaled(enc(bgr(640, 480), ".jpg"), MP, None)[1] == 1
+    assert reduction("JPEG", 640, 480, lambda w, h: (640, 480)) == (1, cv2.IMREAD_COLOR)
+
+
+def test_a_scaled_decode_is_the_image_averaged_down():
+    """libjpeg's 1/4 DCT scaling against the full decode averaged over 4x4 blocks: the same
+    picture to within JPEG rounding, so the model sees what it would have seen."""
+    yy, xx = np.mgrid[0:480, 0:640]
+    smooth = np.stack([xx * 255 // 640, yy * 255 // 480, (xx + yy) * 255 // 1120], -1).astype(np.uint8)
+    cv2.circle(smooth, (320, 240), 90, (30, 200, 60), -1)
+    data = enc(smooth, ".jpg", [cv2.IMWRITE_JPEG_QUALITY, 90])
+    full = decode(data, MP)
+    small, factor = decode_scaled(data, MP, letterbox_128)
+    assert factor == 4
+    averaged = cv2.resize(full, (160, 120), interpolation=cv2.INTER_AREA)
+    diff = np.abs(small.astype(int) - averaged.astype(int))
+    assert diff.mean() < 2.0 and np.percentile(diff, 99) < 16
+
+
+def test_a_scaled_decode_keeps_the_exif_orientation():
+    plain = enc(bgr(640, 480), ".jpg")
+    small, factor = decode_scaled(with_exif_orientation(plain, 6), MP, letterbox_128)
+    assert factor == 4 and small.shape == (160, 120, 3)  # turned: 480 wide, 640 high, at 1/4
