@@ -50,7 +50,8 @@ class TrainConfig:
     grounding_weight: float = 1.0
     grounding_sigma: float = 0.09  # the grounding target's Gaussian, in [-1, 1] units
     presence_weight: float = 0.5
-    detection_weighting: bool = True  # λ(t) = σ_data² / c_out(t)² in L_detection (else 1)
+    detection_weighting: bool = True  # λ(t) = min(σ_data² / c_out(t)², cap) in L_detection (else 1)
+    detection_weight_cap: float = 4.0
     # bookkeeping
     seed: int = 0
     threads: int = 0  # 0: torch's default

@@ -3,8 +3,9 @@ auxiliary heads' losses (grounding, presence), on one batch.
 
 λ(t) choices (the paper leaves them open): L_score uses λ(t) = 1 - α_t, which turns it into
 the usual noise-prediction loss ‖ε̂ - z‖²; L_consistency uses λ = 1; L_detection uses
-λ(t) = σ_data² / c_out(t)² (Karras et al.'s weighting: F_θ's error counts the same at
-every t), or 1 with ``detection_weighting=False``.
+λ(t) = min(σ_data² / c_out(t)², λ_max) (Karras et al.'s weighting, under which F_θ's
+error counts the same at every t, capped: see ``objective_losses``), or 1 with
+``detection_weighting=False``.
 """
 
 from __future__ import annotations
@@ -39,6 +40,11 @@ def grounding_target(anchor: torch.Tensor, centres: torch.Tensor, sigma: float) 
     return (-d2 / (2 * sigma**2)).softmax(-1)
 
 
+def detection_weight(schedule: NoiseSchedule, t: torch.Tensor, cap: float) -> torch.Tensor:
+    """λ(t) of L_detection: min(σ_data² / c_out(t)², cap) (see ``objective_losses``)."""
+    return (schedule.sigma_data / schedule.c_out(t)).pow(2).clamp(max=cap)
+
+
 def objective_losses(
     model: LLGD,
     target_model: LLGD | None,
@@ -46,6 +52,7 @@ def objective_losses(
     boundaries: torch.Tensor,
     grounding_sigma: float,
     detection_weighting: bool = True,
+    detection_weight_cap: float = 4.0,
 ) -> dict[str, torch.Tensor]:
     """All losses of one batch, unweighted; targets of absent prompts only train presence."""
     schedule: NoiseSchedule = model.schedule
@@ -89,9 +96,12 @@ def objective_losses(
     losses["consistency"] = (f_hi - f_lo).pow(2).sum(-1).mean()
 
     # L_detection: λ(t_i)‖f_θ(x_{t_i}, t_i, y) - x_0‖², on the same noisy sample (i + 1 ~ U{2..N}),
-    # with λ(t) = σ_data² / c_out(t)²: 1 where x_t is mostly noise, large near ε. With λ = 1
-    # the error near ε is scaled by c_out² ≈ 0 and F_θ never learns to denoise there, so
-    # that every re-noising step of Algorithm 1 only adds noise.
-    weight = (schedule.sigma_data / schedule.c_out(t_hi)).pow(2) if detection_weighting else torch.ones_like(t_hi)
+    # with λ(t) = min(σ_data² / c_out(t)², λ_max): 1 where x_t is mostly noise, larger
+    # towards ε. With λ = 1 the error at small and middle t is scaled by c_out² ≪ 1 and F_θ
+    # barely learns to denoise there, so that a re-noising step of Algorithm 1 does not
+    # refine. Uncapped, λ reaches ~10⁴ next to ε (t < 2), where sampling never calls the
+    # network, and those few terms take the gradient clip's whole budget; λ_max = 4 (reached
+    # at t ≈ 80) keeps the weighting where the sampler works.
+    weight = detection_weight(schedule, t_hi, detection_weight_cap) if detection_weighting else torch.ones_like(t_hi)
     losses["detection"] = (weight * (f_hi - x0).pow(2).sum(-1)).mean()
     return losses

@@ -61,7 +61,8 @@ class Objective(nn.Module):
 
     def forward(self, batch: Batch, target: LLGD | None) -> dict[str, torch.Tensor]:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16 and batch.image.device.type == "cpu"):
-            return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma, self.cfg.detection_weighting)
+            return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma,
+                                   self.cfg.detection_weighting, self.cfg.detection_weight_cap)
 
 
 def total_loss(losses: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tensor:

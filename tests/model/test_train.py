@@ -150,3 +150,16 @@ def test_ddp_with_two_cpu_processes(tmp_path):
     assert rows[-1]["samples_per_s"] > 0
     model, _, record = load_weights(tmp_path / "run" / WEIGHTS)
     assert "x 2 process(es)" in record["hardware"]
+
+
+def test_detection_weight_is_karras_capped():
+    from core.schedule import NoiseSchedule
+    from model.losses import detection_weight
+
+    schedule = NoiseSchedule()
+    t = torch.tensor(schedule.boundaries(2000)[1:], dtype=torch.float32)  # every t_{i+1} training draws
+    w = detection_weight(schedule, t, 4.0)
+    assert torch.isfinite(w).all() and w.max() == 4.0 and (w >= 1.0 - 1e-6).all()
+    big = t > 200
+    assert torch.allclose(w[big], (schedule.sigma_data / schedule.c_out(t[big])) ** 2)  # uncapped where it is small
+    assert abs(w[-1].item() - 1.0) < 1e-3  # at T, x_T is all noise: λ = 1, as without weighting
