@@ -44,14 +44,17 @@ def consistency_sample(
     """
     tp = check_time_points(time_points, schedule)
     batch = condition.shape[0]
-    t = np.full((batch,), tp[0], dtype=np.float32)
+    # Everything that depends on the time points only, once: at one hypothesis the numpy
+    # around a call costs as much as a third of the call itself.
+    times = [np.full((batch,), ti, dtype=np.float32) for ti in tp]
+    alphas = [np.float32(schedule.alpha(ti)) for ti in tp[1:]]
+    keep = [np.sqrt(a) for a in alphas]  # float32 scalars: x_t stays float32
+    noise = [np.sqrt(np.float32(1.0) - a) for a in alphas]
     x = rng.standard_normal((batch, grasp_size), dtype=np.float32)  # x_T ~ N(0, I)
-    x0 = f(x, t, condition)  # x_0 <- f(x_T, T, y)
-    for ti in tp[1:]:
+    x0 = f(x, times[0], condition)  # x_0 <- f(x_T, T, y)
+    for t_i, k, n in zip(times[1:], keep, noise):
         z = rng.standard_normal((batch, grasp_size), dtype=np.float32)
-        a = np.float32(schedule.alpha(ti))
-        x_t = np.sqrt(a) * x0 + np.sqrt(np.float32(1.0) - a) * z  # re-noise x_0 to t_i
-        x0 = f(x_t.astype(np.float32), np.full((batch,), ti, dtype=np.float32), condition)
+        x0 = f(k * x0 + n * z, t_i, condition)  # re-noise x_0 to t_i, then x_0 <- f(x_{t_i}, t_i, y)
     return x0
 
 
