@@ -26,26 +26,42 @@ PLOTS = ROOT / "docs" / "benchmarks"
 
 
 def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
-    """Export ``bundle`` (and its int8 sibling) again unless it is of ``checkpoint`` and of
-    this software's format; returns what was done."""
+    """Export ``bundle`` (int8, served) and its float32 source again unless both are of
+    ``checkpoint`` and of this software's format; returns what was done."""
     from core.manifest import FORMAT_VERSION, sha256_of
 
     manifest = bundle / "manifest.json"
-    int8 = bundle.with_name(bundle.name + "-int8") / "manifest.json"
+    float32 = float32_of(bundle) / "manifest.json"
     digest = sha256_of(checkpoint)
 
     def current(path: Path) -> bool:
         m = json.loads(path.read_text()) if path.is_file() else {}
         return m.get("format_version") == FORMAT_VERSION and m.get("training", {}).get("checkpoint_sha256") == digest
 
-    if current(manifest) and current(int8):
-        return "up to date with models/default/model.pt (and its int8 sibling)"
+    if current(manifest) and current(float32):
+        return "up to date with models/default/model.pt (and its float32 source)"
     cmd = [sys.executable, "-m", "export", "--checkpoint", str(checkpoint), "--out", str(bundle), "--quantize", "int8"]
     if evaluation.is_file():
         cmd += ["--evaluation", str(evaluation)]
     print("re-exporting:", " ".join(cmd), file=sys.stderr, flush=True)
     subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
     return "re-exported from models/default/model.pt at the start of this run"
+
+
+def float32_of(bundle: Path) -> Path:
+    """The float32 bundle that ``make bundle``'s int8 one was quantized from."""
+    return bundle.with_name(bundle.name + "-float32")
+
+
+def precision(bundle: Path) -> str:
+    """'int8' for a bundle of ``export --quantize int8``, else 'float32'."""
+    manifest = json.loads((bundle / "manifest.json").read_text()) if (bundle / "manifest.json").is_file() else {}
+    return "int8" if "int8" in manifest.get("parity", {}) else "float32"
+
+
+def served(r: dict) -> str:
+    """The label of the served bundle's rows in table 2."""
+    return r["http"].get("label", "float32")
 
 
 def check(value, limit, less: bool = True) -> str:
@@ -57,10 +73,10 @@ def check(value, limit, less: bool = True) -> str:
 
 def targets(r: dict) -> list[list[object]]:
     """The issue's targets against this run's figures."""
-    http = {(x["steps"], x["prompt"]): x for x in r["http"]["rows"] if x.get("bundle", "float32") == "float32"}
+    http = {(x["steps"], x["prompt"]): x for x in r["http"]["rows"] if x.get("bundle", "float32") == served(r)}
     rows = []
     by_bundle = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
-    for bundle in ("float32", "int8"):
+    for bundle in (served(r), "float32") if served(r) != "float32" else ("float32",):
         for steps, prompt, limit in ((3, "new", 15.0), (10, "new", 18.0), (3, "seen", 10.0)):
             x = by_bundle.get((bundle, steps, prompt))
             if x:
@@ -115,7 +131,7 @@ def findings(r: dict) -> list[str]:
     """The closing note: what the tables say, with their numbers."""
     out = []
     http = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
-    seen, new = http.get(("float32", 3, "seen")), http.get(("float32", 3, "new"))
+    seen, new = http.get((served(r), 3, "seen")), http.get((served(r), 3, "new"))
     if seen and new:
         out.append(f"**Text cache** (table 2, 3 steps): a seen prompt's encode stage takes {seen['server_p50']['encode']:.1f} ms "
                    f"against {new['server_p50']['encode']:.1f} ms for a new one, and the request {seen['p50']:.1f} ms against "
@@ -125,10 +141,10 @@ def findings(r: dict) -> list[str]:
                    f"{rest['preprocess']:.1f}, denoise {rest['denoise']:.1f}, the server's other work (body parsing, queue, "
                    f"hand-off, JSON) {seen['server_other_p50']:.1f}, HTTP and the client outside the server "
                    f"{seen['outside_server_p50']:.1f}.")
-    i8 = http.get(("int8", 3, "new"))
-    if new and i8:
-        out.append(f"**int8 bundle** (table 2, new prompt, 3 steps): p50 {i8['p50']:.1f} ms against {new['p50']:.1f} ms for float32, "
-                   f"encode {i8['server_p50']['encode']:.1f} against {new['server_p50']['encode']:.1f} ms; success in table 3.")
+    f32 = http.get(("float32", 3, "new"))
+    if new and f32 and served(r) != "float32":
+        out.append(f"**int8 bundle** (table 2, new prompt, 3 steps): p50 {new['p50']:.1f} ms against {f32['p50']:.1f} ms for float32, "
+                   f"encode {new['server_p50']['encode']:.1f} against {f32['server_p50']['encode']:.1f} ms; success in table 3.")
     for m in r["denoise"]["merge"]:
         if m["hypotheses"] == 16:
             out.append(f"**Merge on arrays** (16 hypotheses): {m['arrays_ms']:.2f} ms against {m['pairwise_ms']:.1f} ms pair by pair "
@@ -211,7 +227,8 @@ def write_docs(r: dict, meta: dict) -> None:
         "the service has not seen, every request (the text encoder runs). Stage columns are the medians of the server's "
         "own `timing_ms`; *total* is the server's whole time for the request; *server other* is total minus the four "
         "stages (parsing the body, the queue, the hand-off to a worker thread, the JSON); *outside server* is the "
-        "client's time minus total (HTTP, loopback, the client). The int8 rows serve `bundles/default-int8` (table 3).",
+        "client's time minus total (HTTP, loopback, the client). The int8 rows serve the default bundle `bundles/default` "
+        "(`make bundle`), the float32 rows its float32 source `bundles/default-float32` (table 3).",
         "",
         __import__("bench.http_latency", fromlist=["markdown"]).markdown(r["http"]),
         "",
@@ -288,17 +305,17 @@ def main(argv: list[str] | None = None) -> int:
             "machine": machine(), "training_jobs_start": training_jobs()}
     meta["bundle_state"] = fresh_bundle(args.bundle, args.checkpoint, args.evaluation)
     meta["evaluation_stale"] = args.evaluation.stat().st_mtime < args.checkpoint.stat().st_mtime
-    int8 = args.bundle.with_name(args.bundle.name + "-int8")
+    float32 = float32_of(args.bundle)
     steps = [
         ("accuracy", lambda: accuracy.run(args.bundle, args.evaluation, requests=10 if q else 40)),
         ("http", lambda: __import__("bench.http_latency", fromlist=["run"]).run(
-            args.bundle, requests=30 if q else 120, also={"int8": int8} if (int8 / "manifest.json").is_file() else None,
-            also_steps=(3, 10))),
+            args.bundle, requests=30 if q else 120, label=precision(args.bundle),
+            also={"float32": float32} if (float32 / "manifest.json").is_file() else None, also_steps=(3, 10))),
         ("denoise", lambda: denoise.run(args.bundle, repeats=10 if q else 40)),
-        ("engines", lambda: engines.run(args.bundle, int8, args.checkpoint, repeats=15 if q else 60, samples=40 if q else 200)),
+        ("engines", lambda: engines.run(float32, args.bundle, args.checkpoint, repeats=15 if q else 60, samples=40 if q else 1800)),
         ("tuning", lambda: tuning.run(args.bundle, repeats=15 if q else 40, seconds=2.0 if q else 4.0)),
         ("concurrency", lambda: concurrency.run(args.bundle, requests=100 if q else 400, seconds=3.0 if q else 6.0)),
-        ("floor", lambda: floor.run(args.bundle, args.checkpoint, repeats=20 if q else 60)),
+        ("floor", lambda: floor.run(float32, args.checkpoint, repeats=20 if q else 60)),
     ]
     results = {}
     for name, fn in steps:

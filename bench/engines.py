@@ -76,11 +76,13 @@ def parts_torch(model, text, bundle, inputs, hypotheses: int):
             "consistency step": lambda: model.consistency(x, t, batch), "model share (3 steps)": whole}
 
 
-def success(bundle, samples, steps_list=(1, 3)) -> dict:
+def success(bundle, samples, steps_list=(1, 3, 10), chunk: int = 100) -> dict:
+    """Success at each step count, one hypothesis a sample, the same noise for every bundle."""
     from export.parity import decisions
 
-    enc = bundle.encode([s.image for s in samples], [s.prompt for s in samples])
-    return {steps: float(np.mean(decisions(bundle, samples, enc.condition, steps)[0])) for steps in steps_list}
+    condition = np.concatenate([bundle.encode([s.image for s in samples[i:i + chunk]], [s.prompt for s in samples[i:i + chunk]]).condition
+                                for i in range(0, len(samples), chunk)])
+    return {steps: float(np.mean(decisions(bundle, samples, condition, steps)[0])) for steps in steps_list}
 
 
 def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int = 50, thread_counts=(1, 2),
@@ -132,7 +134,7 @@ def markdown(result: dict) -> str:
               [[r["threads"], r["part"], r["torch_ms"], r["onnx_ms"], f"{r['ratio']:.2f}×"] for r in result["eager_vs_onnx"]])
     if not result["float32_vs_int8"]:
         return a
-    b = table(["bundle", "text ms", "image+fusion ms", "success 1 step %", "success 3 steps %", "ONNX files MB"],
+    b = table(["bundle", "text ms", "image+fusion ms", "success 1 step %", "success 3 steps %", "success 10 steps %", "ONNX files MB"],
               [[r["bundle"], r["text_ms"], r["image_fusion_ms"], f"{100 * r['success_1']:.1f}", f"{100 * r['success_3']:.1f}",
-                f"{r['onnx_mb']:.0f}"] for r in result["float32_vs_int8"]])
+                f"{100 * r.get('success_10', float('nan')):.1f}", f"{r['onnx_mb']:.0f}"] for r in result["float32_vs_int8"]])
     return a + "\n\n" + b

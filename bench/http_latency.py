@@ -40,20 +40,20 @@ def measure(url: str, jpeg: bytes, prompt: str, steps: int, requests: int, warmu
 
 
 def run(bundle: Path, requests: int = 100, warmup: int = 10, steps_list=(1, 3, 10), settings: dict | None = None,
-        also: dict[str, Path] | None = None, also_steps=(3,)) -> dict:
+        also: dict[str, Path] | None = None, also_steps=(3,), label: str = "float32") -> dict:
     """Rows for ``bundle`` at ``steps_list``, and for each bundle of ``also`` (label -> folder)
     at ``also_steps``."""
     _, jpeg, prompt = scene()
     rows = []
     base = 0
-    for label, folder, counts in [("float32", bundle, steps_list)] + [(k, v, also_steps) for k, v in (also or {}).items()]:
+    for name, folder, counts in [(label, bundle, steps_list)] + [(k, v, also_steps) for k, v in (also or {}).items()]:
         with service(folder, **(settings or {})) as server:
             for steps in counts:
                 for fresh in (False, True):
-                    rows.append(measure(server.url, jpeg, prompt, steps, requests, warmup, fresh, start=base) | {"bundle": label})
+                    rows.append(measure(server.url, jpeg, prompt, steps, requests, warmup, fresh, start=base) | {"bundle": name})
                     base += warmup + requests
     return {"bundle": str(bundle), "image": "640x480 JPEG", "jpeg_bytes": len(jpeg), "prompt": prompt,
-            "settings": settings or {}, "rows": rows}
+            "settings": settings or {}, "label": label, "rows": rows}
 
 
 def markdown(result: dict) -> str:

@@ -5,13 +5,15 @@
 The parity report (ONNX Runtime against torch, on random inputs and on real samples, and
 the success decisions of 200 evaluation samples at 1 and 3 steps with the same noise) is
 printed and stored in the manifest; the export fails if any check fails.
+
+With ``--quantize int8`` the bundle at ``--out`` is the int8 one, and the float32 bundle it
+was quantized from (and is compared with) is written next to it, as ``<out>-float32``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -28,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, type=Path, help="the bundle folder to write (replaced)")
     parser.add_argument("--evaluation", type=Path, help="evaluation JSON to record in the manifest")
     parser.add_argument("--parity-samples", type=int, default=200)
-    parser.add_argument("--quantize", choices=["int8"], help="also write an int8 bundle next to it")
+    parser.add_argument("--quantize", choices=["int8"], help="write the int8 bundle at --out, its float32 source at <out>-float32")
     parser.add_argument("--version", default="0.1.0", help="the model's version in the manifest")
     args = parser.parse_args(argv)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
@@ -48,7 +50,7 @@ def _export(args, parser, log) -> int:
     if model.objective != "consistency":
         parser.error(f"{args.checkpoint} is a {model.objective} model; only consistency models are served")
     text = TextEncoder()
-    out = fresh_folder(args.out)
+    out = fresh_folder(args.out.with_name(args.out.name + "-float32") if args.quantize else args.out)
     log(f"exporting {args.checkpoint} to {out}")
     export_graphs(model, text, out)
     write_tokenizer(out, MAX_TOKENS)
@@ -73,12 +75,13 @@ def _export(args, parser, log) -> int:
         return 1
 
     if args.quantize:
-        q_out = args.out.with_name(args.out.name + "-int8")
-        report = quantize_bundle(model, out, q_out, args.parity_samples, log)
-        if not report["kept"]:
-            shutil.rmtree(q_out, ignore_errors=True)
+        report = quantize_bundle(model, out, args.out, args.parity_samples, log)
         log(json.dumps(report, indent=2))
-    print(json.dumps({"bundle": str(out), "parity": parity, "sizes": sizes}, indent=2))
+        if not report["holds"]:
+            log(f"WARNING: int8 loses {100 * report['max_success_drop']:.1f} points of success on {args.parity_samples} samples "
+                f"or is not faster (speed-up {report['speedup']:.2f}x); the float32 bundle is {out}")
+        sizes = {p.name: p.stat().st_size for p in sorted(args.out.iterdir())}
+    print(json.dumps({"bundle": str(args.out), "float32": str(out), "parity": parity, "sizes": sizes}, indent=2))
     return 0
 
 

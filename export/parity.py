@@ -161,7 +161,7 @@ def quantize_graphs(folder: Path, out: Path) -> list[str]:
 
 def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
     """An int8 copy of the bundle (``quantize_graphs``), with its latency and success next to
-    float32's; ``kept`` when success drops by at most 1 point and the encoder is faster."""
+    float32's; ``holds`` when success drops by at most 1 point and the encoder is faster."""
     if out.exists():
         shutil.rmtree(out)
     shutil.copytree(folder, out)
@@ -183,7 +183,7 @@ def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Calla
     drop = max(report["float32"][f"success_{s}"] - report["int8"][f"success_{s}"] for s in PARITY_STEPS)
     report["max_success_drop"] = drop
     report["speedup"] = report["float32"]["encoder_ms_batch1"] / report["int8"]["encoder_ms_batch1"]
-    report["kept"] = drop <= 0.01 and report["speedup"] > 1.0  # slower is never worth it
+    report["holds"] = drop <= 0.01 and report["speedup"] > 1.0  # slower is never worth it
     report["method"] = {"text.onnx": "dynamic int8, MatMul/Gemm", "encoder.onnx": f"static QDQ int8, Conv, {CALIBRATION_SAMPLES} training samples"}
     write_manifest(out, int8.model_copy(update={"parity": {"int8": report}}))
     log(f"int8: {report}")
