@@ -135,7 +135,7 @@ class InputTransform:
         """``to_image`` of (N, 5) rectangles."""
         sx, sy = self.scale
         ox, oy = self.offset
-        return transform_rects(rects, np.diag([1.0 / sx, 1.0 / sy]), (-ox / sx, -oy / sy))
+        return transform_rects(rects, ((1.0 / sx, 0.0), (0.0, 1.0 / sy)), (-ox / sx, -oy / sy))
 
     def pixel_matrix(self) -> np.ndarray:
         """2x3 matrix for ``cv2.warpAffine`` (which works in pixel-index coordinates, pixel

@@ -184,6 +184,7 @@ def is_success(
 # against the scalar ``iou`` and ``is_success`` on many random pairs).
 
 _INSIDE_TOLERANCE = 1e-9  # pixels: a corner on the other's border counts as inside
+_NEXT_CORNER = np.array([1, 2, 3, 0])
 
 
 def as_array(grasps: Sequence[Grasp]) -> np.ndarray:
@@ -205,17 +206,24 @@ def normalize_angles(angles: np.ndarray) -> np.ndarray:
 def transform_rects(rects: np.ndarray, matrix: np.ndarray, offset: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
     """(N, 5) rectangles under the affine map p -> matrix @ p + offset, by
     ``Grasp.transformed``'s rule (written here once, for arrays)."""
-    m = np.asarray(matrix, dtype=np.float64).reshape(2, 2)
-    det = abs(float(np.linalg.det(m)))
+    (a, b), (c, d) = np.asarray(matrix, dtype=np.float64).reshape(2, 2).tolist()
+    det = abs(a * d - b * c)
     if det == 0.0:
         raise ValueError("cannot map a grasp through a singular matrix")
     rects = np.asarray(rects, np.float64).reshape(-1, 5)
-    r = np.radians(rects[:, 4])
-    mu = np.stack([np.cos(r), -np.sin(r)], 1) @ m.T  # the opening direction u, mapped
-    stretch = np.hypot(mu[:, 0], mu[:, 1])
-    centre = rects[:, :2] @ m.T + np.asarray(offset, dtype=np.float64)
-    angle = np.degrees(np.arctan2(-mu[:, 1], mu[:, 0]))  # minus: y points down
-    return np.column_stack([centre, rects[:, 2] * stretch, rects[:, 3] * det / stretch, normalize_angles(angle)])
+    x, y, w, h, angle = rects.T
+    r = np.radians(angle)
+    cos, msin = np.cos(r), -np.sin(r)  # u = (cos, -sin), the opening direction
+    mu_x, mu_y = a * cos + b * msin, c * cos + d * msin  # u, mapped
+    stretch = np.hypot(mu_x, mu_y)
+    ox, oy = (float(v) for v in offset)
+    out = np.empty_like(rects)
+    out[:, 0] = a * x + b * y + ox
+    out[:, 1] = c * x + d * y + oy
+    out[:, 2] = w * stretch
+    out[:, 3] = h * det / stretch
+    out[:, 4] = normalize_angles(np.degrees(np.arctan2(-mu_y, mu_x)))  # minus: y points down
+    return out
 
 
 def corners_array(rects: np.ndarray) -> np.ndarray:
@@ -256,7 +264,7 @@ def intersection_area_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     # b's frame: x along u = (cos, -sin), y along v = (sin, cos)
     p = np.stack([d[..., 0] * cos - d[..., 1] * sin, d[..., 0] * sin + d[..., 1] * cos], -1)
     half = 0.5 * b[:, None, 2:4]  # (N, 1, 2) half width, half height of b
-    e = np.roll(p, -1, axis=1) - p  # (N, 4, 2) edges of a, corner k to corner k+1
+    e = p[:, _NEXT_CORNER] - p  # (N, 4, 2) edges of a, corner k to corner k+1
     with np.errstate(divide="ignore", invalid="ignore"):
         lo, hi = (-half - p) / e, (half - p) / e  # where each edge meets each slab's two lines
     flat = e == 0.0  # an edge parallel to a slab: all in it, or none
@@ -278,7 +286,7 @@ def intersection_area_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     rows = np.arange(n)[:, None]
     ring, kept = q[rows, order], valid[rows, order]
     ring = np.where(kept[..., None], ring, ring[:, :1, :])  # unused slots (sorted last) repeat the first vertex
-    nxt = np.roll(ring, -1, axis=1)
+    nxt = np.concatenate([ring[:, 1:], ring[:, :1]], 1)  # each vertex's successor (np.roll is ~10x slower)
     area = 0.5 * np.abs((ring[..., 0] * nxt[..., 1] - ring[..., 1] * nxt[..., 0]).sum(1))
     empty = (count < 3) | (a[:, 2] * a[:, 3] == 0.0) | (b[:, 2] * b[:, 3] == 0.0)
     return np.where(empty, 0.0, area)

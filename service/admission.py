@@ -27,7 +27,8 @@ class Admission:
         self.running = 0
 
     @asynccontextmanager
-    async def slot(self) -> AsyncIterator[None]:
+    async def slot(self) -> AsyncIterator[bool]:
+        """A computing slot; yields whether the request had to wait for it."""
         if self.admitted >= self.concurrency + self.queue:
             self.metrics.shed.inc()
             raise overloaded(f"the service is at capacity ({self.concurrency} computing, {self.queue} waiting); "
@@ -35,11 +36,12 @@ class Admission:
         self.admitted += 1
         self._publish()
         try:
+            waited = self._slots.locked()  # every slot taken: this request queues
             async with self._slots:
                 self.running += 1
                 self._publish()
                 try:
-                    yield
+                    yield waited
                 finally:
                     self.running -= 1
         finally:

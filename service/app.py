@@ -254,9 +254,11 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
                             num_grasps=fields.num_grasps, seed=seed, image_bytes=len(image))
         assert svc.admission is not None and svc.executor is not None
         queued = time.perf_counter()
-        async with svc.admission.slot():
+        async with svc.admission.slot() as waited:
             state["timings"]["queue"] = (time.perf_counter() - queued) * 1e3
-            if await request.is_disconnected():  # gone while queued: do not compute for nobody
+            # gone while queued: do not compute for nobody (asked only after a wait: the
+            # check costs a task switch, and a request admitted at once has just been read)
+            if waited and await request.is_disconnected():
                 state["log"]["error"] = "client_closed"
                 return Response(status_code=CLIENT_CLOSED)
             run = partial(engine.run, image, fields.prompt, steps, fields.num_grasps, seed, fields.sampler)
