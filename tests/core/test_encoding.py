@@ -631,3 +631,14 @@ class TestApply:
         t = InputTransform((640, 480), 224)
         with pytest.raises(ValueError):
             t.apply(np.zeros((640, 480, 3), dtype=np.uint8))  # (W, H) swapped
+
+
+def test_normalise_images_is_the_formula_in_nchw():
+    from core.encoding import normalise_images
+
+    images = np.random.default_rng(0).integers(0, 256, (2, 5, 7, 3), dtype=np.uint8)
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    got = normalise_images(images, mean, std)
+    want = ((images / 255.0 - np.array(mean)) / np.array(std)).transpose(0, 3, 1, 2)
+    assert got.dtype == np.float32 and got.shape == (2, 3, 5, 7) and got.flags["C_CONTIGUOUS"]
+    assert np.abs(got - want).max() < 1e-5
