@@ -76,15 +76,6 @@ def parts_torch(model, text, bundle, inputs, hypotheses: int):
             "consistency step": lambda: model.consistency(x, t, batch), "model share (3 steps)": whole}
 
 
-def success(bundle, samples, steps_list=(1, 3, 10), chunk: int = 100) -> dict:
-    """Success at each step count, one hypothesis a sample, the same noise for every bundle."""
-    from export.parity import decisions
-
-    condition = np.concatenate([bundle.encode([s.image for s in samples[i:i + chunk]], [s.prompt for s in samples[i:i + chunk]]).condition
-                                for i in range(0, len(samples), chunk)])
-    return {steps: float(np.mean(decisions(bundle, samples, condition, steps)[0])) for steps in steps_list}
-
-
 def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int = 50, thread_counts=(1, 2),
         hypotheses: int = 16, samples: int = 200) -> dict:
     import torch
@@ -114,7 +105,7 @@ def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int 
                                              "ratio": median(tt) / median(to)})
     torch.set_num_threads(len(__import__("os").sched_getaffinity(0)))
     if int8_dir is not None and (int8_dir / "manifest.json").is_file():
-        from export.parity import evaluation_samples
+        from export.parity import evaluation_samples, success_by_steps
 
         chosen = evaluation_samples(samples)
         for name, folder in (("float32", bundle_dir), ("int8", int8_dir)):
@@ -123,7 +114,7 @@ def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int 
             size = sum(p.stat().st_size for p in folder.iterdir() if p.suffix == ".onnx")
             row = {"bundle": name, "text_ms": timed(parts["text"], repeats), "image_fusion_ms": timed(parts["image+fusion"], repeats),
                    "onnx_mb": size / 1e6}
-            row |= {f"success_{k}": v for k, v in success(bundle, chosen).items()}
+            row |= {f"success_{k}": v for k, v in success_by_steps(bundle, chosen).items()}
             row["samples"] = len(chosen)
             out["float32_vs_int8"].append(row)
     return out

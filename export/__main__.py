@@ -29,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", required=True, help="a model.pt written by model.train")
     parser.add_argument("--out", required=True, type=Path, help="the bundle folder to write (replaced)")
     parser.add_argument("--evaluation", type=Path, help="evaluation JSON to record in the manifest")
-    parser.add_argument("--parity-samples", type=int, default=200)
+    parser.add_argument("--parity-samples", type=int, default=200, help="test samples of the float32 parity check")
+    parser.add_argument("--int8-samples", type=int, default=1800, help="test samples int8 is measured on against float32")
     parser.add_argument("--quantize", choices=["int8"], help="write the int8 bundle at --out, its float32 source at <out>-float32")
     parser.add_argument("--version", default="0.1.0", help="the model's version in the manifest")
     args = parser.parse_args(argv)
@@ -75,10 +76,11 @@ def _export(args, parser, log) -> int:
         return 1
 
     if args.quantize:
-        report = quantize_bundle(model, out, args.out, args.parity_samples, log)
+        log(f"quantizing to int8 and measuring it against float32 on {args.int8_samples} test samples")
+        report = quantize_bundle(model, out, args.out, args.int8_samples, log)
         log(json.dumps(report, indent=2))
         if not report["holds"]:
-            log(f"WARNING: int8 loses {100 * report['max_success_drop']:.1f} points of success on {args.parity_samples} samples "
+            log(f"WARNING: int8 loses {100 * report['mean_success_drop']:.1f} points of success on {report['samples']} samples "
                 f"or is not faster (speed-up {report['speedup']:.2f}x); the float32 bundle is {out}")
         sizes = {p.name: p.stat().st_size for p in sorted(args.out.iterdir())}
     print(json.dumps({"bundle": str(args.out), "float32": str(out), "parity": parity, "sizes": sizes}, indent=2))

@@ -159,9 +159,23 @@ def quantize_graphs(folder: Path, out: Path) -> list[str]:
     return [text, encoder]
 
 
+INT8_STEPS = (1, 3, 10)
+
+
+def success_by_steps(bundle: Bundle, samples, steps_list=INT8_STEPS, chunk: int = 100) -> dict[int, float]:
+    """Success at each step count, one hypothesis a sample, the same noise for every bundle
+    (the encoder runs in chunks: a batch of thousands of images would take gigabytes)."""
+    condition = np.concatenate([bundle.encode([s.image for s in samples[i:i + chunk]], [s.prompt for s in samples[i:i + chunk]]).condition
+                                for i in range(0, len(samples), chunk)])
+    return {steps: float(np.mean(decisions(bundle, samples, condition, steps)[0])) for steps in steps_list}
+
+
 def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
     """An int8 copy of the bundle (``quantize_graphs``), with its latency and success next to
-    float32's; ``holds`` when success drops by at most 1 point and the encoder is faster."""
+    float32's on ``count`` test samples at 1, 3 and 10 steps; ``holds`` when success drops by
+    at most 1 point on average over the three (one step count alone is noisier: on 1800
+    samples a paired difference has a standard error of about half a point) and the
+    encoder is faster."""
     if out.exists():
         shutil.rmtree(out)
     shutil.copytree(folder, out)
@@ -172,18 +186,16 @@ def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Calla
     int8 = manifest.model_copy(update={"files": files, "version": manifest.version + "-int8", "parity": {}})
     write_manifest(out, int8)
     samples = evaluation_samples(count)
-    report: dict = {}
+    report: dict = {"samples": len(samples)}
     for name, path in (("float32", folder), ("int8", out)):
         bundle = Bundle(path, threads=2)
-        enc = bundle.encode([s.image for s in samples], [s.prompt for s in samples])
         report[name] = {"encoder_ms_batch1": encoder_latency_ms(bundle, samples)}
-        for steps in PARITY_STEPS:
-            flags, _ = decisions(bundle, samples, enc.condition, steps)
-            report[name][f"success_{steps}"] = float(np.mean(flags))
-    drop = max(report["float32"][f"success_{s}"] - report["int8"][f"success_{s}"] for s in PARITY_STEPS)
-    report["max_success_drop"] = drop
+        report[name] |= {f"success_{steps}": v for steps, v in success_by_steps(bundle, samples).items()}
+    drops = [report["float32"][f"success_{s}"] - report["int8"][f"success_{s}"] for s in INT8_STEPS]
+    report["max_success_drop"] = max(drops)
+    report["mean_success_drop"] = float(np.mean(drops))
     report["speedup"] = report["float32"]["encoder_ms_batch1"] / report["int8"]["encoder_ms_batch1"]
-    report["holds"] = drop <= 0.01 and report["speedup"] > 1.0  # slower is never worth it
+    report["holds"] = report["mean_success_drop"] <= 0.01 and report["speedup"] > 1.0  # slower is never worth it
     report["method"] = {"text.onnx": "dynamic int8, MatMul/Gemm", "encoder.onnx": f"static QDQ int8, Conv, {CALIBRATION_SAMPLES} training samples"}
     write_manifest(out, int8.model_copy(update={"parity": {"int8": report}}))
     log(f"int8: {report}")

@@ -250,12 +250,12 @@ def client_env_job(tmp_path_factory):
 @pytest.fixture(scope="module")
 def bundle(client_env_job, tmp_path_factory) -> Path:
     """`make bundle`'s own recipe (read with make -n) into a temporary folder, with fewer
-    parity samples (the graphs do not depend on them)."""
+    parity and int8 samples (the graphs do not depend on them)."""
     out = tmp_path_factory.mktemp("bundle") / "mine"
     recipe = subprocess.run([*MAKE, "-n", "bundle", f"BUNDLE_DIR={out}"], cwd=ROOT, capture_output=True,
                             text=True, timeout=60, check=True).stdout.strip().splitlines()
     assert len(recipe) == 1 and " -m export " in recipe[0], recipe
-    run_shell(recipe[0] + " --parity-samples 8", ROOT, timeout=600)
+    run_shell(recipe[0] + " --parity-samples 8 --int8-samples 8", ROOT, timeout=600)
     assert (out / "manifest.json").is_file()
     return out
 

@@ -169,10 +169,12 @@ def test_quantize_int8_writes_the_int8_bundle_at_out_and_its_float32_source_besi
     float32 one it was quantized from and measured against."""
     out = tmp_path / "served"
     checkpoint = bundle_dir.parent / "model.pt"
-    assert export_main(["--checkpoint", str(checkpoint), "--out", str(out), "--quantize", "int8", "--parity-samples", "8"]) == 0
+    assert export_main(["--checkpoint", str(checkpoint), "--out", str(out), "--quantize", "int8", "--parity-samples", "8",
+                        "--int8-samples", "8"]) == 0
     f32, i8 = load_manifest(tmp_path / "served-float32"), load_manifest(out)
     assert i8.version == f32.version + "-int8" and f32.parity["passed"]
     report = i8.parity["int8"]
-    assert set(report) >= {"float32", "int8", "max_success_drop", "speedup", "holds"}
+    assert set(report) >= {"float32", "int8", "max_success_drop", "mean_success_drop", "speedup", "holds"}
+    assert set(report["int8"]) == {"encoder_ms_batch1", "success_1", "success_3", "success_10"} and report["samples"] == 8
     assert (out / "text.onnx").stat().st_size < (tmp_path / "served-float32" / "text.onnx").stat().st_size
     assert Bundle(out).encode([np.full((60, 90, 3), 120, np.uint8)], ["grasp the mug"]).condition.shape == (1, i8.condition_size)
