@@ -101,7 +101,7 @@ def objective_losses(
     # barely learns to denoise there, so that a re-noising step of Algorithm 1 does not
     # refine. Uncapped, λ reaches ~10⁴ next to ε (t < 2), where sampling never calls the
     # network, and those few terms take the gradient clip's whole budget; λ_max = 4 (reached
-    # at t ≈ 80) keeps the weighting where the sampler works.
+    # at t ≈ 85) keeps the weighting where the sampler works.
     weight = detection_weight(schedule, t_hi, detection_weight_cap) if detection_weighting else torch.ones_like(t_hi)
     losses["detection"] = (weight * (f_hi - x0).pow(2).sum(-1)).mean()
     return losses
