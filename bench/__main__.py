@@ -19,7 +19,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from . import accuracy, concurrency, denoise, engines, floor, tuning
-from .common import ROOT, machine, save, training_jobs
+from .common import ROOT, machine, precision, save, training_jobs
 
 DOCS = ROOT / "docs" / "benchmarks.md"
 PLOTS = ROOT / "docs" / "benchmarks"
@@ -53,15 +53,14 @@ def float32_of(bundle: Path) -> Path:
     return bundle.with_name(bundle.name + "-float32")
 
 
-def precision(bundle: Path) -> str:
-    """'int8' for a bundle of ``export --quantize int8``, else 'float32'."""
-    manifest = json.loads((bundle / "manifest.json").read_text()) if (bundle / "manifest.json").is_file() else {}
-    return "int8" if "int8" in manifest.get("parity", {}) else "float32"
-
-
 def served(r: dict) -> str:
     """The label of the served bundle's rows in table 2."""
     return r["http"].get("label", "float32")
+
+
+def lean(r: dict) -> list[dict]:
+    """Table 2's rows from the lean client (``common.LeanClient``), which the targets read."""
+    return [x for x in r["http"]["rows"] if x.get("client", "lean") == "lean"]
 
 
 def check(value, limit, less: bool = True) -> str:
@@ -73,9 +72,9 @@ def check(value, limit, less: bool = True) -> str:
 
 def targets(r: dict) -> list[list[object]]:
     """The issue's targets against this run's figures."""
-    http = {(x["steps"], x["prompt"]): x for x in r["http"]["rows"] if x.get("bundle", "float32") == served(r)}
+    http = {(x["steps"], x["prompt"]): x for x in lean(r) if x.get("bundle", "float32") == served(r)}
     rows = []
-    by_bundle = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
+    by_bundle = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in lean(r)}
     for bundle in (served(r), "float32") if served(r) != "float32" else ("float32",):
         for steps, prompt, limit in ((3, "new", 15.0), (10, "new", 18.0), (3, "seen", 10.0)):
             x = by_bundle.get((bundle, steps, prompt))
@@ -130,8 +129,9 @@ def prose(doc: str, skip_first: bool = False) -> str:
 def findings(r: dict) -> list[str]:
     """The closing note: what the tables say, with their numbers."""
     out = []
-    http = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in r["http"]["rows"]}
+    http = {(x.get("bundle", "float32"), x["steps"], x["prompt"]): x for x in lean(r)}
     seen, new = http.get((served(r), 3, "seen")), http.get((served(r), 3, "new"))
+    via_httpx = {x["prompt"]: x for x in r["http"]["rows"] if x.get("client") == "httpx"}
     if seen and new:
         out.append(f"**Text cache** (table 2, 3 steps): a seen prompt's encode stage takes {seen['server_p50']['encode']:.1f} ms "
                    f"against {new['server_p50']['encode']:.1f} ms for a new one, and the request {seen['p50']:.1f} ms against "
@@ -141,6 +141,11 @@ def findings(r: dict) -> list[str]:
                    f"{rest['preprocess']:.1f}, denoise {rest['denoise']:.1f}, the server's other work (body parsing, queue, "
                    f"hand-off, JSON) {seen['server_other_p50']:.1f}, HTTP and the client outside the server "
                    f"{seen['outside_server_p50']:.1f}.")
+        if "seen" in via_httpx:
+            x = via_httpx["seen"]
+            out.append(f"**The client** (seen prompt, 3 steps): httpx's p50 {x['p50']:.1f} ms against the lean client's "
+                       f"{seen['p50']:.1f} ms ({x['outside_server_p50']:.1f} against {seen['outside_server_p50']:.1f} ms outside "
+                       "the server): the rest of table 2 and the targets use the lean client.")
     f32 = http.get(("float32", 3, "new"))
     if new and f32 and served(r) != "float32":
         out.append(f"**int8 bundle** (table 2, new prompt, 3 steps): p50 {new['p50']:.1f} ms against {f32['p50']:.1f} ms for float32, "
@@ -221,14 +226,18 @@ def write_docs(r: dict, meta: dict) -> None:
         "",
         "## 2. End-to-end latency over HTTP",
         "",
-        "`python -m service` (uvicorn) on loopback, one client (httpx, keep-alive), a 640×480 JPEG "
+        "`python -m service` (uvicorn) on loopback, one client, a 640×480 JPEG "
         f"({r['http']['jpeg_bytes']} bytes), multipart, `num_grasps=1`; {r['http']['rows'][0]['requests']} timed requests "
         "per row after 10 warm-up ones. *seen*: the same prompt every request (the text cache answers); *new*: a prompt "
         "the service has not seen, every request (the text encoder runs). Stage columns are the medians of the server's "
         "own `timing_ms`; *total* is the server's whole time for the request; *server other* is total minus the four "
         "stages (parsing the body, the queue, the hand-off to a worker thread, the JSON); *outside server* is the "
         "client's time minus total (HTTP, loopback, the client). The int8 rows serve the default bundle `bundles/default` "
-        "(`make bundle`), the float32 rows its float32 source `bundles/default-float32` (table 3).",
+        "(`make bundle`), the float32 rows its float32 source `bundles/default-float32` (table 3). *lean*: one "
+        "keep-alive connection of the standard library's `http.client` with the multipart body built by hand "
+        "(`bench.common.LeanClient`), the cost of a client in C or of wrk, so the table measures the service; *httpx*: "
+        "`httpx.Client` with keep-alive and its own multipart encoder, what a Python program built on httpx (such as "
+        "this project's SDK) sees.",
         "",
         __import__("bench.http_latency", fromlist=["markdown"]).markdown(r["http"]),
         "",

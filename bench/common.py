@@ -3,6 +3,7 @@ a real service process on a free loopback port."""
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
 import platform
@@ -71,6 +72,12 @@ def scene(index: int = 4, size: tuple[int, int] = (640, 480)) -> tuple[np.ndarra
     return image, jpeg.tobytes(), s.prompt
 
 
+def precision(bundle: Path) -> str:
+    """'int8' for a bundle of ``export --quantize int8``, else 'float32'."""
+    manifest = json.loads((bundle / "manifest.json").read_text()) if (bundle / "manifest.json").is_file() else {}
+    return "int8" if "int8" in manifest.get("parity", {}) else "float32"
+
+
 def new_prompt(i: int, base: str) -> str:
     """A prompt the service has not seen (a different token sequence per ``i``)."""
     return f"{base} ({i})"
@@ -126,6 +133,41 @@ def service(bundle: Path, **settings: object) -> Iterator[Server]:
             proc.wait(30)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def multipart(fields: dict[str, str], jpeg: bytes, boundary: str = "llgd-bench-boundary") -> tuple[bytes, str]:
+    """(body, Content-Type) of a multipart/form-data POST /grasp: the text ``fields`` and the
+    JPEG as the ``image`` part, built by hand (the boundary never occurs in a JPEG's bytes
+    here: the benchmark's one image is checked)."""
+    assert boundary.encode() not in jpeg
+    head = b"".join(f'--{boundary}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode()
+                    for k, v in fields.items())
+    image = (f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="scene.jpg"\r\n'
+             "Content-Type: image/jpeg\r\n\r\n").encode()
+    return head + image + jpeg + f"\r\n--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
+
+
+class LeanClient:
+    """One keep-alive HTTP/1.1 connection (the standard library's ``http.client``) that
+    POSTs a hand-built multipart body: what a client in C or wrk costs, so that a latency
+    table measures the service rather than a Python HTTP library (httpx adds about 1 ms a
+    request here; table 2 has a row with it)."""
+
+    def __init__(self, url: str, timeout: float = 60.0) -> None:
+        host, port = url.removeprefix("http://").rsplit(":", 1)
+        self.connection = http.client.HTTPConnection(host, int(port), timeout=timeout)
+
+    def grasp(self, fields: dict[str, str], jpeg: bytes) -> dict:
+        body, content_type = multipart(fields, jpeg)
+        self.connection.request("POST", "/grasp", body=body, headers={"Content-Type": content_type})
+        response = self.connection.getresponse()
+        data = response.read()
+        if response.status != 200:
+            raise RuntimeError(f"POST /grasp answered {response.status}: {data[:500]!r}")
+        return json.loads(data)
+
+    def close(self) -> None:
+        self.connection.close()
 
 
 def save(name: str, data: dict) -> Path:
