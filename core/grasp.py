@@ -185,6 +185,7 @@ def is_success(
 
 _INSIDE_TOLERANCE = 1e-9  # pixels: a corner on the other's border counts as inside
 _NEXT_CORNER = np.array([1, 2, 3, 0])
+_U_SIGN, _V_SIGN = np.array([-1.0, 1.0, 1.0, -1.0]), np.array([-1.0, -1.0, 1.0, 1.0])  # corner k = c + U_k u + V_k v
 
 
 def as_array(grasps: Sequence[Grasp]) -> np.ndarray:
@@ -228,23 +229,23 @@ def transform_rects(rects: np.ndarray, matrix: np.ndarray, offset: Sequence[floa
 
 def corners_array(rects: np.ndarray) -> np.ndarray:
     """(N, 4, 2) corners of (N, 5) rectangles, in ``Grasp.corners``' order."""
-    x, y, w, h, a = (rects[:, i] for i in range(5))
+    x, y, w, h, a = (rects[:, i, None] for i in range(5))
     r = np.radians(a)
     cos, sin = np.cos(r), np.sin(r)
-    hu = 0.5 * w[:, None] * np.stack([cos, -sin], 1)  # (N, 2) half opening along u
-    hv = 0.5 * h[:, None] * np.stack([sin, cos], 1)  # (N, 2) half jaw along v
-    c = np.stack([x, y], 1)
-    return np.stack([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv], 1)
+    ux, uy, vx, vy = 0.5 * w * cos, -0.5 * w * sin, 0.5 * h * sin, 0.5 * h * cos  # half opening u, half jaw v
+    out = np.empty((len(rects), 4, 2))
+    out[..., 0] = x + _U_SIGN * ux + _V_SIGN * vx  # c - u - v, c + u - v, c + u + v, c - u + v
+    out[..., 1] = y + _U_SIGN * uy + _V_SIGN * vy
+    return out
 
 
 def _inside(points: np.ndarray, rects: np.ndarray) -> np.ndarray:
     """(N, P) whether each of the (N, P, 2) points lies in its row's rectangle (N, 5)."""
-    r = np.radians(rects[:, 4])
-    u = np.stack([np.cos(r), -np.sin(r)], 1)[:, None, :]
-    v = np.stack([np.sin(r), np.cos(r)], 1)[:, None, :]
-    d = points - rects[:, None, :2]
-    return ((np.abs((d * u).sum(-1)) <= 0.5 * rects[:, 2:3] + _INSIDE_TOLERANCE)
-            & (np.abs((d * v).sum(-1)) <= 0.5 * rects[:, 3:4] + _INSIDE_TOLERANCE))
+    r = np.radians(rects[:, 4, None])
+    cos, sin = np.cos(r), np.sin(r)
+    dx, dy = points[..., 0] - rects[:, 0, None], points[..., 1] - rects[:, 1, None]
+    return ((np.abs(dx * cos - dy * sin) <= 0.5 * rects[:, 2:3] + _INSIDE_TOLERANCE)  # along u = (cos, -sin)
+            & (np.abs(dx * sin + dy * cos) <= 0.5 * rects[:, 3:4] + _INSIDE_TOLERANCE))  # along v = (sin, cos)
 
 
 def intersection_area_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -258,11 +259,13 @@ def intersection_area_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     n = len(a)
     if n == 0:
         return np.zeros(0)
+    # a in b's frame (x along b's u = (cos, -sin), y along its v = (sin, cos)): a rectangle
+    # centred at (c_a - c_b) . (u, v), turned by a's angle less b's
     r = np.radians(b[:, 4])
-    cos, sin = np.cos(r)[:, None], np.sin(r)[:, None]
-    d = corners_array(a) - b[:, None, :2]  # (N, 4, 2) a's corners from b's centre
-    # b's frame: x along u = (cos, -sin), y along v = (sin, cos)
-    p = np.stack([d[..., 0] * cos - d[..., 1] * sin, d[..., 0] * sin + d[..., 1] * cos], -1)
+    cos, sin = np.cos(r), np.sin(r)
+    dx, dy = a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]
+    a_in_b = np.stack([dx * cos - dy * sin, dx * sin + dy * cos, a[:, 2], a[:, 3], a[:, 4] - b[:, 4]], 1)
+    p = corners_array(a_in_b)  # (N, 4, 2) a's corners
     half = 0.5 * b[:, None, 2:4]  # (N, 1, 2) half width, half height of b
     e = p[:, _NEXT_CORNER] - p  # (N, 4, 2) edges of a, corner k to corner k+1
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -278,9 +281,9 @@ def intersection_area_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ends = np.concatenate([p + t0[..., None] * e, p + t1[..., None] * e], 1)  # (N, 8, 2)
     box = half * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])  # (N, 4, 2): b's corners
     points = np.concatenate([ends, box], 1)  # (N, 12, 2)
-    valid = np.concatenate([clipped, clipped, _inside(corners_array(b), a)], 1)
+    valid = np.concatenate([clipped, clipped, _inside(box, a_in_b)], 1)
     count = valid.sum(1)
-    centre = (points * valid[..., None]).sum(1) / np.maximum(count, 1)[:, None]
+    centre = (valid[:, None, :].astype(np.float64) @ points)[:, 0] / np.maximum(count, 1)[:, None]  # mean of the valid points
     q = points - centre[:, None, :]
     order = np.argsort(np.where(valid, np.arctan2(q[..., 1], q[..., 0]), np.inf), axis=1)
     rows = np.arange(n)[:, None]
