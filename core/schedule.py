@@ -10,8 +10,8 @@ The paper leaves the schedule open; LLGD uses the linear variance-preserving sch
 and the consistency function f = c_skip(t) x_t + c_out(t) F(x_t, t, y) with Karras et
 al.'s (EDM) skip and output scalings, carried over to this schedule through the
 noise-to-signal ratio s2(t) = (1 - alpha_t) / alpha_t and taken relative to the boundary
-eps, so that c_skip(eps) = 1 and c_out(eps) = 0 exactly (the boundary condition
-f(x_eps, eps) = x_eps):
+eps, so that c_skip(eps) = 1 and c_out(eps) = 0 (the boundary condition f(x_eps, eps) =
+x_eps; at t <= eps the two are set to 1 and 0, so it holds exactly in every dtype):
 
 - d(t) = s2(t) - s2(eps)
 - c_skip(t) = sigma_data^2 / (d + sigma_data^2) * sqrt(alpha_eps / alpha_t)
@@ -24,6 +24,7 @@ definition.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,6 +37,19 @@ def _exp(v: Any) -> Any:
 
 def _sqrt(v: Any) -> Any:
     return v.sqrt() if hasattr(v, "sqrt") else np.sqrt(v)
+
+
+def _relu(v: Any) -> Any:
+    return v.clamp(min=0.0) if hasattr(v, "clamp") else np.maximum(v, 0.0)
+
+
+def _where(condition: Any, a: float, b: Any) -> Any:
+    """``a`` where ``condition`` holds, else ``b``, in ``b``'s type and dtype."""
+    if hasattr(b, "masked_fill"):  # torch
+        return b.masked_fill(condition, a)
+    if isinstance(b, np.ndarray):
+        return np.where(condition, b.dtype.type(a), b)
+    return type(b)(a) if condition else b
 
 
 @dataclass(frozen=True)
@@ -78,23 +92,24 @@ class NoiseSchedule:
         a = self.alpha(t)
         return (1.0 - a) / a
 
-    def _from_eps(self, t: Any) -> tuple[Any, Any]:
-        """(d(t), alpha_eps / alpha_t), computed in t's own dtype from eps in that dtype, so
-        that at t = eps they are exactly 0 and 1 (no float64-vs-float32 residue)."""
-        eps = t * 0 + self.eps if hasattr(t, "shape") else self.eps
-        d = self.noise_to_signal(t) - self.noise_to_signal(eps)
-        return d * (d > 0), _exp(self.rho(eps) - self.rho(t))  # d > 0 guards rounding
+    def _scalings(self, t: Any) -> tuple[Any, Any, Any]:
+        """(d(t), alpha_eps / alpha_t, whether t <= eps), from d = exp(-rho_t) - exp(-rho_eps)
+        (s2 = 1 / alpha - 1) with eps's terms as constants: the fewest operations, since an
+        exported graph runs each one on every call."""
+        eps_term = -self.rho(self.eps)  # a Python float
+        minus_rho = t * (self.beta_min + (self.beta_max - self.beta_min) / (2.0 * self.T) * t)  # -rho_t, factored
+        d = _relu(_exp(minus_rho) - math.exp(eps_term))  # >= 0: rounding just above eps
+        return d, _exp(minus_rho - eps_term), t <= self.eps
 
     def c_skip(self, t: Any) -> Any:
-        d, ratio = self._from_eps(t)
+        d, ratio, at_eps = self._scalings(t)
         sd2 = self.sigma_data**2
-        # = sd2 / (d + sd2), written so that it is exactly 1 at d = 0 for torch too (torch
-        # computes float / tensor as reciprocal(tensor) * float, 1 ulp off for most sd2)
-        return 1.0 / (1.0 + d / sd2) * _sqrt(ratio)
+        # exactly 1 at eps (the boundary condition) whatever the rounding of the formula
+        return _where(at_eps, 1.0, sd2 / (d + sd2) * _sqrt(ratio))
 
     def c_out(self, t: Any) -> Any:
-        d, _ = self._from_eps(t)
-        return self.sigma_data * _sqrt(d) / _sqrt(d + self.sigma_data**2)
+        d, _, at_eps = self._scalings(t)
+        return _where(at_eps, 0.0, self.sigma_data * _sqrt(d / (d + self.sigma_data**2)))
 
     def euler_step(self, x: Any, score: Any, t_from: Any, t_to: Any) -> Any:
         """One Euler step of the probability-flow ODE dx/dt = -1/2 gamma_t [x + s(x, t, y)]
