@@ -89,7 +89,8 @@ soak: install $(BUNDLE_DIR)/manifest.json
 bundle: install
 	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR) --quantize int8
 
-$(BUNDLE_DIR)/manifest.json: $(MODEL_DIR)/model.pt
+# core/manifest.py holds the bundle format version: a newer format rebuilds the bundle
+$(BUNDLE_DIR)/manifest.json: $(MODEL_DIR)/model.pt core/manifest.py
 	$(MAKE) bundle
 
 serve: install $(BUNDLE_DIR)/manifest.json

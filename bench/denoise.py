@@ -1,8 +1,9 @@
 """The denoise stage alone, in process: K hypotheses sampled with the consistency network
 (one ONNX Runtime call per step for all K), turned into rectangles in the 640x480 image and
-merged. Its cost per step is the slope of a least-squares line through 1, 3 and 10 steps;
-the merge is timed on its own, against the pair-by-pair merge it replaced (kept here, and
-only here, for that ratio).
+merged. Its cost per step is the slope of a least-squares line through 1, 3 and 10 steps
+of the sampling alone (noise, network calls, rectangles; the merge runs once a request, not
+once a step); the merge is timed on its own, against the pair-by-pair merge it replaced
+(kept here, and only here, for that ratio).
 """
 
 from __future__ import annotations
@@ -61,7 +62,9 @@ def run(bundle_dir: Path, hypotheses=(1, 16, 64), steps_list=(1, 3, 10), repeats
                     sample_times.append((t1 - t) * 1e3)
             per_steps[steps] = {"denoise_ms": median(times), "sample_ms": median(sample_times)}
         xs = np.array(steps_list, float)
-        slope = float(np.polyfit(xs, [per_steps[s]["denoise_ms"] for s in steps_list], 1)[0])
+        # per step: the slope of the sampling alone (the merge is once per request, and its
+        # cost depends on how the K answers cluster, which differs between step counts)
+        slope = float(np.polyfit(xs, [per_steps[s]["sample_ms"] for s in steps_list], 1)[0])
         rows.append({"hypotheses": k, "by_steps": {str(s): v for s, v in per_steps.items()}, "per_step_ms": slope})
         grasps = grasps_of(engine.hypotheses_in_image(condition, "consistency", 3, 0, size))
         old = [_time(lambda: pairwise_merge(grasps, 1)) for _ in range(max(3, repeats // (1 + k // 8)))]
@@ -80,8 +83,10 @@ def _time(fn) -> float:
 
 def markdown(result: dict) -> str:
     steps = list(result["rows"][0]["by_steps"])
-    a = table(["K hypotheses"] + [f"denoise ms, {s} step{'s' if s != '1' else ''}" for s in steps] + ["per step ms (slope)"],
-              [[r["hypotheses"]] + [r["by_steps"][s]["denoise_ms"] for s in steps] + [f"{r['per_step_ms']:.3f}"] for r in result["rows"]])
+    a = table(["K hypotheses"] + [f"denoise ms, {s} step{'s' if s != '1' else ''}" for s in steps]
+              + [f"sampling alone ms, {s} step{'s' if s != '1' else ''}" for s in steps] + ["per step ms (slope of sampling)"],
+              [[r["hypotheses"]] + [r["by_steps"][s]["denoise_ms"] for s in steps] + [r["by_steps"][s]["sample_ms"] for s in steps]
+               + [f"{r['per_step_ms']:.3f}"] for r in result["rows"]])
     b = table(["K hypotheses", "merge, pair by pair (before) ms", "merge on arrays (now) ms", "speed-up", "same answer"],
               [[m["hypotheses"], f"{m['pairwise_ms']:.3f}", f"{m['arrays_ms']:.3f}", f"{m['ratio']:.0f}×", "yes" if m["same_answer"] else "NO"]
                for m in result["merge"]])

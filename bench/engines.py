@@ -35,19 +35,18 @@ def parts_onnx(bundle, image: np.ndarray, prompt: str, hypotheses: int):
     ids, mask, _ = bundle.tokens([prompt])
     images = bundle.model_images([image])
     feats = bundle.text_features(ids, mask)
-    cond, _ = bundle.run_condition(images, feats, mask)
-    batch = np.repeat(cond, hypotheses, 0)
+    cond, _ = bundle.run_condition(images, feats, mask)  # (1, D): shared by the K rows, as the service does
     x = np.random.default_rng(0).standard_normal((hypotheses, 6)).astype(np.float32)
-    t = np.full((hypotheses,), 1000.0, np.float32)
+    t = np.full((1,), 1000.0, np.float32)
     points = bundle.points(3)
 
     def whole():
         f = bundle.text_features(ids, mask)
         c, _ = bundle.run_condition(images, f, mask)
-        bundle.sample(np.repeat(c, hypotheses, 0), "consistency", 3, np.random.default_rng(0))
+        bundle.sample(c, "consistency", 3, np.random.default_rng(0), hypotheses)
 
     return {"text": lambda: bundle.text_features(ids, mask), "image+fusion": lambda: bundle.run_condition(images, feats, mask),
-            "consistency step": lambda: bundle.f(x, t, batch), "model share (3 steps)": whole}, (ids, mask, images, points)
+            "consistency step": lambda: bundle.f(x, t, cond), "model share (3 steps)": whole}, (ids, mask, images, points)
 
 
 def parts_torch(model, text, bundle, inputs, hypotheses: int):
@@ -60,9 +59,8 @@ def parts_torch(model, text, bundle, inputs, hypotheses: int):
     with torch.no_grad():
         feats = text(ids_t, mask_t)
         cond = model.encoder(images_t, feats, mask_t)[0]
-    batch = cond.repeat(hypotheses, 1)
     x = torch.from_numpy(np.random.default_rng(0).standard_normal((hypotheses, 6)).astype(np.float32))
-    t = torch.full((hypotheses,), 1000.0)
+    t = torch.full((1,), 1000.0)
 
     def f(x_t, tt, c):
         return model.consistency(torch.from_numpy(x_t), torch.from_numpy(tt), torch.from_numpy(c)).numpy()
@@ -70,10 +68,10 @@ def parts_torch(model, text, bundle, inputs, hypotheses: int):
     def whole():
         fe = text(ids_t, mask_t)
         c = model.encoder(images_t, fe, mask_t)[0].numpy()
-        consistency_sample(f, np.repeat(c, hypotheses, 0), points, bundle.schedule, np.random.default_rng(0), 6)
+        consistency_sample(f, c, points, bundle.schedule, np.random.default_rng(0), 6, hypotheses)
 
     return {"text": lambda: text(ids_t, mask_t), "image+fusion": lambda: model.encoder(images_t, feats, mask_t),
-            "consistency step": lambda: model.consistency(x, t, batch), "model share (3 steps)": whole}
+            "consistency step": lambda: model.consistency(x, t, cond), "model share (3 steps)": whole}
 
 
 def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int = 50, thread_counts=(1, 2),

@@ -90,8 +90,7 @@ def flops(checkpoint: Path, bundle, image: np.ndarray, prompt: str, hypotheses: 
         feats = text(ids_t, mask_t)
         cond = model.encoder(images, feats, mask_t)[0]
         calls = {"text": lambda: text(ids_t, mask_t), "image+fusion": lambda: model.encoder(images, feats, mask_t),
-                 "consistency step": lambda: model.consistency(torch.zeros(hypotheses, 6), torch.full((hypotheses,), 500.0),
-                                                               cond.repeat(hypotheses, 1))}
+                 "consistency step": lambda: model.consistency(torch.zeros(hypotheses, 6), torch.full((1,), 500.0), cond)}
         for name, call in calls.items():
             counter = FlopCounterMode(display=False)
             with counter:

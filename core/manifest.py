@@ -18,11 +18,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from .encoding import GRASP_VECTOR_SIZE, GraspEncoding
 from .schedule import NoiseSchedule
 
+# 3: ``consistency`` and ``score`` take ``t`` (R,) and ``condition`` (R, D) with R = 1 or
+#    the batch of ``x_t``, so the K hypotheses of a request share one condition row.
 # 2: the text encoder is its own graph (``text``: tokens -> token features) and ``encoder``
 #    takes those features, so a service can cache them per prompt; 1 had one encoder graph
 #    from tokens. Older formats are refused with the command that rebuilds the bundle.
-FORMAT_VERSION = 2
-OLDEST_FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+OLDEST_FORMAT_VERSION = 3
 MANIFEST = "manifest.json"
 
 

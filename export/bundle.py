@@ -6,7 +6,9 @@
 - ``encoder.onnx``: ``image`` (B,3,S,S) float32 normalised, ``text_features`` (B,L,384)
   and ``attention_mask`` (B,L) int64 -> ``condition`` (B,D) and ``presence`` (B,)
   probability: the image encoder and the fusion.
-- ``consistency.onnx``: ``x_t`` (B,G), ``t`` (B,) float32, ``condition`` (B,D) -> ``x0`` (B,G).
+- ``consistency.onnx``: ``x_t`` (B,G), ``t`` (R,) float32, ``condition`` (R,D) -> ``x0`` (B,G),
+  with R = B (a time and a condition per row) or R = 1 (one for all B rows: the service's
+  K hypotheses of a request, whose condition-only layers then run once).
 - ``score.onnx``: the same inputs -> ``score`` (B,G), for the teacher ODE sampler.
 """
 
@@ -81,10 +83,12 @@ def export_graphs(model: LLGD, text: TextEncoder, out: Path) -> None:
         "image": {0: "batch"}, "text_features": tokens, "attention_mask": tokens,
         "condition": {0: "batch"}, "presence": {0: "batch"},
     })
-    x, t, y = torch.zeros(3, 6), torch.full((3,), 500.0), torch.zeros(3, d)
-    per_batch = {name: {0: "batch"} for name in ("x_t", "t", "condition", "x0", "score")}
-    _export(model.consistency, (x, t, y), GRAPHS["consistency"], out, per_batch)
-    _export(model.score, (x, t, y), GRAPHS["score"], out, per_batch)
+    # Traced with one (t, condition) row for three x_t rows: nothing in the graph may tie the
+    # two batch sizes together, so both R = 1 (shared) and R = B run (the parity checks both).
+    x, t, y = torch.zeros(3, 6), torch.full((1,), 500.0), torch.zeros(1, d)
+    axes = {"x_t": {0: "batch"}, "x0": {0: "batch"}, "score": {0: "batch"}, "t": {0: "rows"}, "condition": {0: "rows"}}
+    _export(model.consistency, (x, t, y), GRAPHS["consistency"], out, axes)
+    _export(model.score, (x, t, y), GRAPHS["score"], out, axes)
 
 
 def build_manifest(model: LLGD, time_points: dict[int, list[float]], out: Path, training: dict, evaluation: dict, parity: dict, version: str) -> Manifest:

@@ -71,6 +71,13 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
         diffs["x0"] = max(diffs["x0"], _max_diff(bundle.f(x, t, c), f))
         diffs["score_relative"] = max(diffs.get("score_relative", 0.0), _max_diff(bundle.s(x, t, c), s) / (1 + float(np.abs(s).max())))
         diffs.pop("score", None)
+        # one (t, condition) row shared by all b rows of x_t, as the service calls them (format 3)
+        shared = (torch.from_numpy(x), torch.from_numpy(t[:1]), torch.from_numpy(c[:1]))
+        with torch.no_grad():
+            f1, s1 = model.consistency(*shared).numpy(), model.score(*shared).numpy()
+        diffs["x0_shared"] = max(diffs.get("x0_shared", 0.0), _max_diff(bundle.f(x, t[:1], c[:1]), f1))
+        diffs["score_shared_relative"] = max(diffs.get("score_shared_relative", 0.0),
+                                             _max_diff(bundle.s(x, t[:1], c[:1]), s1) / (1 + float(np.abs(s1).max())))
     report["random"] = diffs
 
     # Real samples: the same model inputs (the service's preprocessing and tokens) and the
@@ -98,8 +105,9 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
                              "success_onnx": float(np.mean(flags_ort)), "success_torch": float(np.mean(flags_torch))}
     report["real"] = real
     report["decisions"] = agree
-    checks = [diffs["text_features"], diffs["condition"], diffs["presence"], diffs["x0"], real["condition"], real["presence"]] + [real[f"x0_{s}_steps"] for s in PARITY_STEPS]
-    report["passed"] = bool(max(checks) <= TOLERANCE and diffs["score_relative"] <= TOLERANCE
+    checks = ([diffs[k] for k in ("text_features", "condition", "presence", "x0", "x0_shared")] + [real["condition"], real["presence"]]
+              + [real[f"x0_{s}_steps"] for s in PARITY_STEPS])
+    report["passed"] = bool(max(checks) <= TOLERANCE and max(diffs["score_relative"], diffs["score_shared_relative"]) <= TOLERANCE
                             and all(a["same"] == a["n"] for a in agree.values()))
     log(f"parity: random {diffs}; real {real}; decisions {agree}; passed {report['passed']}")
     return report

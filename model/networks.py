@@ -244,10 +244,10 @@ class ConditionEncoder(nn.Module):
 
 
 def time_embedding(t: torch.Tensor, dim: int, T: float) -> torch.Tensor:
-    """(B, dim) sinusoidal embedding of t in [0, T] (rescaled to [0, 1000])."""
+    """(B, dim) sinusoidal embedding of t (B,) or (B, 1) in [0, T] (rescaled to [0, 1000])."""
     half = dim // 2
     freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
-    arg = (t.float() * (1000.0 / T)).unsqueeze(-1) * freqs
+    arg = (t.float().reshape(-1, 1) * (1000.0 / T)) * freqs
     return torch.cat([arg.sin(), arg.cos()], -1)
 
 
@@ -267,8 +267,18 @@ class GraspMLP(nn.Module):
         )
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        feats = torch.cat([self.x_net(x_t), self.t_net(time_embedding(t, 64, self.T)), self.y_net(y)], -1)
-        return self.head(feats)
+        """x_t (B, G); t (R,) or (R, 1) and y (R, D) with R = B, or R = 1 for one (t, y) shared by
+        all B rows (the service's K hypotheses of one request).
+
+        The first head layer on [x features, t features, y features] is applied as the
+        sum of its three column blocks, the same map as on their concatenation: the t and
+        y blocks then run on R rows and broadcast, so a shared condition costs one row."""
+        h = self.head[0].in_features // 4  # the x and t features' width; y's is 2h
+        w = self.head[0].weight
+        first = (F.linear(self.x_net(x_t), w[:, :h])
+                 + F.linear(self.t_net(time_embedding(t, 64, self.T)), w[:, h:2 * h])
+                 + F.linear(self.y_net(y), w[:, 2 * h:], self.head[0].bias))
+        return self.head[1:](first)
 
 
 class ConsistencyNet(nn.Module):
@@ -281,9 +291,10 @@ class ConsistencyNet(nn.Module):
         self.F = GraspMLP(cfg, condition_size, schedule.T)
 
     def forward(self, x_t, t, y):
+        """x_t (B, G), t (R,), y (R, D), R = B or 1 (``GraspMLP.forward``)."""
         t = t.float().unsqueeze(-1)
         c_skip = self.schedule.c_skip(t)
-        f = c_skip * x_t + self.schedule.c_out(t) * self.F(x_t, t.squeeze(-1), y)
+        f = c_skip * x_t + self.schedule.c_out(t) * self.F(x_t, t, y)
         if self.coords:
             # Away from eps the grasp centre is predicted as an offset from the attention
             # centre: (1 - c_skip) vanishes at eps, so f(x, eps, y) = x still holds exactly.

@@ -10,8 +10,8 @@ loop. The stages are those of DESIGN.md's "One request, as data":
     encode      text.onnx -> token features, or the text cache's copy for a prompt seen
                 before (the text encoder is frozen); then encoder.onnx once -> condition
                 (1, D) and presence
-    denoise     K = LLGD_HYPOTHESES noise draws in ONE batch: the condition repeated K
-                times, Algorithm 1 (or the teacher ODE) -> (K, 6) vectors -> rectangles in
+    denoise     K = LLGD_HYPOTHESES noise draws in ONE batch sharing the one condition
+                row, Algorithm 1 (or the teacher ODE) -> (K, 6) vectors -> rectangles in
                 the original image -> merged and ranked (see merge), all as arrays
 
 Below ``min_presence`` nothing is denoised: the answer is "not found", with no grasps.
@@ -98,8 +98,8 @@ class Engine:
                             image_size: tuple[int, int], factor: int = 1) -> np.ndarray:
         """(K, 5) sampled rectangles in the original image, in sampling order (the seed fixes
         it); ``image_size`` is the decoded image's, 1 / ``factor`` of the original's."""
-        batch = np.repeat(condition, self.hypotheses, axis=0)  # (K, D): one noise draw per row
-        vectors = self.bundle.sample(batch, sampler, steps, np.random.default_rng(seed))  # (K, 6)
+        # K noise draws of the one condition row (1, D): the graphs broadcast it (format 3)
+        vectors = self.bundle.sample(condition, sampler, steps, np.random.default_rng(seed), self.hypotheses)  # (K, 6)
         vectors = vectors[np.isfinite(vectors).all(axis=1)]  # a diverged draw is dropped, not a 500
         rects = self.bundle.rects_in_image(vectors, image_size)
         if factor != 1:  # pixel i of the decoded image is pixels [factor i, factor (i + 1)) of the original

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -13,6 +13,18 @@ from core.encoding import InputTransform, normalise_images
 from core.grasp import Grasp, grasps_of
 from core.manifest import Manifest, load_manifest
 from core.sampler import consistency_sample, ode_sample, time_points_for
+
+
+def _runner(session) -> Callable[[dict[str, np.ndarray]], list[np.ndarray]]:
+    """``feed -> outputs`` for a session. ONNX Runtime's Python ``run`` checks the feed's
+    names in Python on every call before its C++ session checks them again (about 15 µs,
+    a seventh of a consistency step at one hypothesis); the feeds here are built with the
+    graph's own names, so the C++ session is called directly where the binding has it."""
+    names = [o.name for o in session.get_outputs()]
+    inner = getattr(session, "_sess", None)
+    if inner is None or not hasattr(inner, "run"):  # another binding: the public call
+        return lambda feed: session.run(names, feed)
+    return lambda feed: inner.run(names, feed, None)
 
 
 @dataclass
@@ -50,6 +62,8 @@ class Bundle:
 
         self.text = session("text")
         self.encoder, self.consistency, self.score = session("encoder"), session("consistency"), session("score")
+        self._run_text, self._run_encoder = _runner(self.text), _runner(self.encoder)
+        self._run_consistency, self._run_score = _runner(self.consistency), _runner(self.score)
         self.tokenizer = Tokenizer.from_file(str(self.folder / m.text.tokenizer))
         self.tokenizer.enable_truncation(m.text.max_tokens)
         self.tokenizer.no_padding()
@@ -85,11 +99,11 @@ class Bundle:
 
     def text_features(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """(B, L, 384) token features of the frozen text encoder."""
-        return self.text.run(None, {"input_ids": ids, "attention_mask": mask})[0]
+        return self._run_text({"input_ids": ids, "attention_mask": mask})[0]
 
     def run_condition(self, images: np.ndarray, features: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(condition (B, D), presence (B,)) from images and text features."""
-        condition, presence = self.encoder.run(None, {"image": images, "text_features": features, "attention_mask": mask})
+        condition, presence = self._run_encoder({"image": images, "text_features": features, "attention_mask": mask})
         return condition, presence
 
     def run_encoder(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,10 +112,10 @@ class Bundle:
         return self.run_condition(images, self.text_features(ids, mask), mask)
 
     def f(self, x_t: np.ndarray, t: np.ndarray, condition: np.ndarray) -> np.ndarray:
-        return self.consistency.run(None, {"x_t": x_t, "t": t, "condition": condition})[0]
+        return self._run_consistency({"x_t": x_t, "t": t, "condition": condition})[0]
 
     def s(self, x_t: np.ndarray, t: np.ndarray, condition: np.ndarray) -> np.ndarray:
-        return self.score.run(None, {"x_t": x_t, "t": t, "condition": condition})[0]
+        return self._run_score({"x_t": x_t, "t": t, "condition": condition})[0]
 
     def time_points(self, steps: int) -> list[float]:
         points = self.manifest.time_points.get(steps)
@@ -113,13 +127,15 @@ class Bundle:
         """The time points ``sample`` uses (``core.sampler.time_points_for``)."""
         return time_points_for(steps, self.manifest.time_points, self.schedule)
 
-    def sample(self, condition: np.ndarray, sampler: str, steps: int, rng: np.random.Generator) -> np.ndarray:
-        """(B, G) grasp vectors in the model-input frame, one per row of ``condition``."""
+    def sample(self, condition: np.ndarray, sampler: str, steps: int, rng: np.random.Generator,
+               batch: int | None = None) -> np.ndarray:
+        """(B, G) grasp vectors in the model-input frame: ``batch`` samples of one shared
+        condition row (1, D), or one per row of ``condition`` (B, D) when ``batch`` is None."""
         size = self.manifest.encoding.size
         if sampler == "consistency":
-            return consistency_sample(self.f, condition, self.points(steps), self.schedule, rng, size)
+            return consistency_sample(self.f, condition, self.points(steps), self.schedule, rng, size, batch)
         if sampler == "ode":
-            return ode_sample(self.s, condition, steps, self.schedule, rng, size)
+            return ode_sample(self.s, condition, steps, self.schedule, rng, size, batch)
         raise ValueError(f"unknown sampler {sampler!r}; choose 'consistency' or 'ode'")
 
     def to_image(self, vectors: np.ndarray, image_size: tuple[int, int]) -> list[Grasp]:

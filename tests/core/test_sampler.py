@@ -163,6 +163,25 @@ class TestConsistencySample:
         corr = np.mean(z[0] * z[1], axis=0)
         assert np.abs(corr).max() < 5 / math.sqrt(n)
 
+    @pytest.mark.parametrize("tp", TIME_POINTS)
+    def test_one_shared_condition_row_is_the_same_as_it_repeated(self, tp):
+        # the service passes (1, D) for its K hypotheses; the networks broadcast it
+        y = condition(1)
+        f = Recorder(self._x_dependent)
+        shared = consistency_sample(f, y, tp, S, np.random.default_rng(4), G, batch=9)
+        repeated = consistency_sample(self._x_dependent, np.repeat(y, 9, 0), tp, S, np.random.default_rng(4), G)
+        assert shared.shape == (9, G) and shared.tobytes() == repeated.tobytes()
+        for x, t, yy in f.calls:
+            assert x.shape == (9, G) and t.shape == (1,) and yy.shape == (1, D)
+
+    def test_a_condition_of_neither_one_nor_batch_rows_is_refused(self):
+        f = Recorder(lambda x, t, y: x)
+        with pytest.raises(ValueError, match="condition has 3 rows; give 1"):
+            consistency_sample(f, condition(3), [S.T], S, np.random.default_rng(0), G, batch=5)
+        with pytest.raises(ValueError, match="condition has 3 rows; give 1"):
+            ode_sample(f, condition(3), 2, S, np.random.default_rng(0), G, batch=5)
+        assert f.calls == []
+
     def test_invalid_time_points_are_refused_before_any_call(self):
         f = Recorder(lambda x, t, y: x)
         with pytest.raises(ValueError):
@@ -189,6 +208,14 @@ class TestOdeSample:
         assert all(b < a for a, b in zip(times, times[1:]))
         assert times[-1] > S.eps
         np.testing.assert_allclose(times, np.linspace(S.T, S.eps, steps + 1)[:-1], rtol=1e-6)
+
+    def test_one_shared_condition_row_is_the_same_as_it_repeated(self):
+        score = Recorder(lambda x, t, y: (-x + 0.1 * y[:, :1]).astype(np.float32))
+        y = condition(1)
+        shared = ode_sample(score, y, 5, S, np.random.default_rng(2), G, batch=4)
+        repeated = ode_sample(score, np.repeat(y, 4, 0), 5, S, np.random.default_rng(2), G)
+        assert shared.tobytes() == repeated.tobytes()
+        assert all(t.shape == (1,) for _, t, _ in score.calls[:5])
 
     @pytest.mark.parametrize("s0", [0.3, 2.0])
     def test_the_exact_gaussian_score_maps_noise_to_the_data(self, s0):

@@ -64,6 +64,24 @@ def test_dynamic_batch_sizes(bundle_dir, batch):
     assert b.sample(enc.condition, "ode", 4, rng).shape == (batch, 6)
 
 
+@pytest.mark.parametrize("batch", [1, 5, 64])
+def test_one_condition_row_is_broadcast_over_the_batch(bundle_dir, batch):
+    """Format 3: consistency.onnx and score.onnx take one (t, condition) row for all rows of
+    x_t, with the answer of that row repeated; the parity report checked it against torch."""
+    b = Bundle(bundle_dir)
+    rng = np.random.default_rng(batch)
+    x = rng.standard_normal((batch, 6)).astype(np.float32)
+    c = rng.standard_normal((1, b.manifest.condition_size)).astype(np.float32)
+    t = np.array([640.0], np.float32)
+    for net in (b.f, b.s):
+        np.testing.assert_allclose(net(x, t, c), net(x, np.repeat(t, batch), np.repeat(c, batch, 0)), atol=1e-5)
+    shared = b.sample(c, "consistency", 3, np.random.default_rng(0), batch)
+    repeated = b.sample(np.repeat(c, batch, 0), "consistency", 3, np.random.default_rng(0))
+    np.testing.assert_allclose(shared, repeated, atol=1e-5)
+    random = b.manifest.parity["random"]
+    assert random["x0_shared"] <= 1e-4 and random["score_shared_relative"] <= 1e-4
+
+
 @pytest.mark.parametrize("name", ["text.onnx", "encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json"])
 def test_a_flipped_byte_is_refused_naming_the_file(bundle_dir, tmp_path, name):
     copy = tmp_path / "bundle"
@@ -95,7 +113,7 @@ def test_an_older_format_is_refused_with_the_rebuild_command(bundle_dir, tmp_pat
     for p in bundle_dir.iterdir():
         (copy / p.name).write_bytes(p.read_bytes())
     manifest = json.loads((copy / "manifest.json").read_text())
-    manifest["format_version"] = 1  # one encoder graph from tokens: no text.onnx to cache
+    manifest["format_version"] = 2  # graphs that need the condition repeated for each row
     (copy / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BundleError, match="older.*make bundle"):
         load_manifest(copy)

@@ -9,7 +9,7 @@ import torch
 
 from core.encoding import GRASP_VECTOR_SIZE
 from core.schedule import NoiseSchedule
-from model.networks import LLGD, ModelConfig, sinusoidal_2d
+from model.networks import LLGD, ModelConfig, sinusoidal_2d, time_embedding
 from model.text import TextEncoder, TextFeatures, load_tokenizer, padded_length, tokenize
 
 TINY = dict(input_size=64, width=8, dim=32, heads=2, fusion_layers=1, condition_dim=32, hidden=32, local_grid=3)
@@ -107,6 +107,22 @@ def test_regression_baseline_shares_the_encoder():
     assert not hasattr(model, "consistency")
     with pytest.raises(ValueError, match="objective"):
         LLGD(ModelConfig(**TINY), NoiseSchedule(), objective="diffusion")
+
+
+@pytest.mark.parametrize("coords", [True, False])
+def test_one_shared_time_and_condition_row_is_the_same_as_it_repeated(coords):
+    """x_t (B, G) with t (1,) and y (1, D) broadcast: what the service's K hypotheses of one
+    request run; the first head layer's three column blocks equal it on the concatenation."""
+    model = tiny(coords=coords).eval()
+    y = torch.randn(1, model.encoder.condition_size)
+    x = torch.randn(7, GRASP_VECTOR_SIZE)
+    t = torch.tensor([420.0])
+    with torch.no_grad():
+        for net in (model.consistency, model.score):
+            assert torch.allclose(net(x, t, y), net(x, t.expand(7), y.expand(7, -1)), atol=1e-6)
+        mlp = model.consistency.F
+        feats = torch.cat([mlp.x_net(x), mlp.t_net(time_embedding(t.expand(7), 64, mlp.T)), mlp.y_net(y.expand(7, -1))], -1)
+        assert torch.allclose(mlp(x, t, y), mlp.head(feats), atol=1e-6)
 
 
 def test_score_network_scales_like_a_score():
