@@ -234,8 +234,9 @@ def write_docs(r: dict, meta: dict) -> None:
         "stages (parsing the body, the queue, the hand-off to a worker thread, the JSON); *outside server* is the "
         "client's time minus total (HTTP, loopback, the client). The int8 rows serve the default bundle `bundles/default` "
         "(`make bundle`), the float32 rows its float32 source `bundles/default-float32` (table 3). *lean*: one "
-        "keep-alive connection of the standard library's `http.client` with the multipart body built by hand "
-        "(`bench.common.LeanClient`), the cost of a client in C or of wrk, so the table measures the service; *httpx*: "
+        "keep-alive HTTP/1.1 connection on a plain socket, the multipart body built by hand and the answer read by its "
+        "Content-Length (`bench.common.LeanClient`), the cost of a client in C or of wrk, so the table measures the "
+        "service; *httpx*: "
         "`httpx.Client` with keep-alive and its own multipart encoder, what a Python program built on httpx (such as "
         "this project's SDK) sees.",
         "",

@@ -3,7 +3,6 @@ a real service process on a free loopback port."""
 
 from __future__ import annotations
 
-import http.client
 import json
 import os
 import platform
@@ -148,26 +147,47 @@ def multipart(fields: dict[str, str], jpeg: bytes, boundary: str = "llgd-bench-b
 
 
 class LeanClient:
-    """One keep-alive HTTP/1.1 connection (the standard library's ``http.client``) that
-    POSTs a hand-built multipart body: what a client in C or wrk costs, so that a latency
-    table measures the service rather than a Python HTTP library (httpx adds about 1 ms a
-    request here; table 2 has a row with it)."""
+    """One keep-alive HTTP/1.1 connection on a plain socket: the request written in one
+    piece, the answer read by its Content-Length. What a client in C or wrk costs, so that
+    a latency table measures the service rather than a Python HTTP library (the standard
+    library's http.client adds about 0.35 ms a request here, httpx about 1 ms; table 2 has
+    rows with httpx)."""
 
     def __init__(self, url: str, timeout: float = 60.0) -> None:
         host, port = url.removeprefix("http://").rsplit(":", 1)
-        self.connection = http.client.HTTPConnection(host, int(port), timeout=timeout)
+        self.host = f"{host}:{port}"
+        self.sock = socket.create_connection((host, int(port)), timeout=timeout)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.pending = b""  # bytes read past the last answer (none, with one request at a time)
 
     def grasp(self, fields: dict[str, str], jpeg: bytes) -> dict:
         body, content_type = multipart(fields, jpeg)
-        self.connection.request("POST", "/grasp", body=body, headers={"Content-Type": content_type})
-        response = self.connection.getresponse()
-        data = response.read()
-        if response.status != 200:
-            raise RuntimeError(f"POST /grasp answered {response.status}: {data[:500]!r}")
-        return json.loads(data)
+        self.sock.sendall(f"POST /grasp HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: {content_type}\r\n"
+                          f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+        data = self.pending
+        while b"\r\n\r\n" not in data:
+            data += self._recv()
+        head, _, data = data.partition(b"\r\n\r\n")
+        lines = head.split(b"\r\n")
+        lengths = [int(line.split(b":", 1)[1]) for line in lines[1:] if line.lower().startswith(b"content-length:")]
+        if not lengths:
+            raise RuntimeError(f"the answer has no Content-Length: {head[:300]!r}")
+        while len(data) < lengths[0]:
+            data += self._recv()
+        answer, self.pending = data[: lengths[0]], data[lengths[0]:]
+        status = int(lines[0].split()[1])
+        if status != 200:
+            raise RuntimeError(f"POST /grasp answered {status}: {answer[:500]!r}")
+        return json.loads(answer)
+
+    def _recv(self) -> bytes:
+        chunk = self.sock.recv(1 << 16)
+        if not chunk:
+            raise RuntimeError("the service closed the connection")
+        return chunk
 
     def close(self) -> None:
-        self.connection.close()
+        self.sock.close()
 
 
 def save(name: str, data: dict) -> Path:

@@ -44,7 +44,7 @@ def run(bundle_dir: Path, hypotheses=(1, 16, 64), steps_list=(1, 3, 10), repeats
 
     image, _, prompt = scene()
     bundle = Bundle(bundle_dir, threads=1)
-    condition = bundle.encode([image], [prompt]).condition
+    condition = bundle.encode([image], [prompt])
     size = (image.shape[1], image.shape[0])
     rows, merges = [], []
     for k in hypotheses:

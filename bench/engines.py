@@ -35,15 +35,15 @@ def parts_onnx(bundle, image: np.ndarray, prompt: str, hypotheses: int):
     ids, mask, _ = bundle.tokens([prompt])
     images = bundle.model_images([image])
     feats = bundle.text_features(ids, mask)
-    cond, _ = bundle.run_condition(images, feats, mask)  # (1, D): shared by the K rows, as the service does
+    cond = bundle.run_condition(images, feats, mask).consistency  # one row: shared by the K rows, as the service does
     x = np.random.default_rng(0).standard_normal((hypotheses, 6)).astype(np.float32)
     t = np.full((1,), 1000.0, np.float32)
     points = bundle.points(3)
 
     def whole():
         f = bundle.text_features(ids, mask)
-        c, _ = bundle.run_condition(images, f, mask)
-        bundle.sample(c, "consistency", 3, np.random.default_rng(0), hypotheses)
+        c = bundle.run_condition(images, f, mask)
+        bundle.sample(c.consistency, "consistency", 3, np.random.default_rng(0), hypotheses)
 
     return {"text": lambda: bundle.text_features(ids, mask), "image+fusion": lambda: bundle.run_condition(images, feats, mask),
             "consistency step": lambda: bundle.f(x, t, cond), "model share (3 steps)": whole}, (ids, mask, images, points)
@@ -53,25 +53,27 @@ def parts_torch(model, text, bundle, inputs, hypotheses: int):
     import torch
 
     from core.sampler import consistency_sample
+    from export.bundle import EncoderGraph
 
     ids, mask, images, points = inputs
     ids_t, mask_t, images_t = torch.from_numpy(ids), torch.from_numpy(mask), torch.from_numpy(images)
+    encoder = EncoderGraph(model)  # what encoder.onnx computes: y, presence and the networks' condition features
     with torch.no_grad():
         feats = text(ids_t, mask_t)
-        cond = model.encoder(images_t, feats, mask_t)[0]
+        cond = encoder(images_t, feats, mask_t)[2]
     x = torch.from_numpy(np.random.default_rng(0).standard_normal((hypotheses, 6)).astype(np.float32))
     t = torch.full((1,), 1000.0)
 
     def f(x_t, tt, c):
-        return model.consistency(torch.from_numpy(x_t), torch.from_numpy(tt), torch.from_numpy(c)).numpy()
+        return model.consistency.step(torch.from_numpy(x_t), torch.from_numpy(tt), torch.from_numpy(c)).numpy()
 
     def whole():
         fe = text(ids_t, mask_t)
-        c = model.encoder(images_t, fe, mask_t)[0].numpy()
+        c = encoder(images_t, fe, mask_t)[2].numpy()
         consistency_sample(f, c, points, bundle.schedule, np.random.default_rng(0), 6, hypotheses)
 
-    return {"text": lambda: text(ids_t, mask_t), "image+fusion": lambda: model.encoder(images_t, feats, mask_t),
-            "consistency step": lambda: model.consistency(x, t, cond), "model share (3 steps)": whole}
+    return {"text": lambda: text(ids_t, mask_t), "image+fusion": lambda: encoder(images_t, feats, mask_t),
+            "consistency step": lambda: model.consistency.step(x, t, cond), "model share (3 steps)": whole}
 
 
 def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int = 50, thread_counts=(1, 2),

@@ -77,6 +77,7 @@ def flops(checkpoint: Path, bundle, image: np.ndarray, prompt: str, hypotheses: 
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
+    from export.bundle import EncoderGraph
     from model.text import TextEncoder
     from model.train import load_weights
 
@@ -88,9 +89,10 @@ def flops(checkpoint: Path, bundle, image: np.ndarray, prompt: str, hypotheses: 
     out = {}
     with torch.no_grad():
         feats = text(ids_t, mask_t)
-        cond = model.encoder(images, feats, mask_t)[0]
-        calls = {"text": lambda: text(ids_t, mask_t), "image+fusion": lambda: model.encoder(images, feats, mask_t),
-                 "consistency step": lambda: model.consistency(torch.zeros(hypotheses, 6), torch.full((1,), 500.0), cond)}
+        encoder = EncoderGraph(model)  # what encoder.onnx computes
+        cond = encoder(images, feats, mask_t)[2]
+        calls = {"text": lambda: text(ids_t, mask_t), "image+fusion": lambda: encoder(images, feats, mask_t),
+                 "consistency step": lambda: model.consistency.step(torch.zeros(hypotheses, 6), torch.full((1,), 500.0), cond)}
         for name, call in calls.items():
             counter = FlopCounterMode(display=False)
             with counter:

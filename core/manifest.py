@@ -18,8 +18,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from .encoding import GRASP_VECTOR_SIZE, GraspEncoding
 from .schedule import NoiseSchedule
 
-# 3: ``consistency`` and ``score`` take ``t`` (R,) and ``condition`` (R, D) with R = 1 or
-#    the batch of ``x_t``, so the K hypotheses of a request share one condition row.
+# 3: ``encoder`` also gives what each network reads of the condition
+#    (``consistency_condition``, ``score_condition``), computed once per condition, and
+#    ``consistency`` and ``score`` take those and ``t`` with R = 1 row or the batch of
+#    ``x_t``, so the K hypotheses of a request share one row.
 # 2: the text encoder is its own graph (``text``: tokens -> token features) and ``encoder``
 #    takes those features, so a service can cache them per prompt; 1 had one encoder graph
 #    from tokens. Older formats are refused with the command that rebuilds the bundle.

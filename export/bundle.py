@@ -4,12 +4,15 @@
   (B,L,384) float32: the frozen MiniLM text encoder alone, so the service can cache its
   output per prompt (it never changes for a prompt).
 - ``encoder.onnx``: ``image`` (B,3,S,S) float32 normalised, ``text_features`` (B,L,384)
-  and ``attention_mask`` (B,L) int64 -> ``condition`` (B,D) and ``presence`` (B,)
-  probability: the image encoder and the fusion.
-- ``consistency.onnx``: ``x_t`` (B,G), ``t`` (R,) float32, ``condition`` (R,D) -> ``x0`` (B,G),
-  with R = B (a time and a condition per row) or R = 1 (one for all B rows: the service's
-  K hypotheses of a request, whose condition-only layers then run once).
-- ``score.onnx``: the same inputs -> ``score`` (B,G), for the teacher ODE sampler.
+  and ``attention_mask`` (B,L) int64 -> ``condition`` y (B,D), ``presence`` (B,)
+  probability, and what each sampler's network reads of y, computed once per condition:
+  ``consistency_condition`` (B,Hc) and ``score_condition`` (B,Hs) (the networks'
+  ``condition_features``). The image encoder, the fusion and those layers.
+- ``consistency.onnx``: ``x_t`` (B,G), ``t`` (R,) float32, ``consistency_condition`` (R,Hc)
+  -> ``x0`` (B,G), with R = B (a time and a condition per row) or R = 1 (one for all B rows:
+  the service's K hypotheses of a request). One step of Algorithm 1: f_θ.
+- ``score.onnx``: ``x_t``, ``t``, ``score_condition`` (R,Hs) -> ``score`` (B,G), for the
+  teacher ODE sampler.
 """
 
 from __future__ import annotations
@@ -31,22 +34,35 @@ NAME = "llgd-synthetic"
 
 
 class EncoderGraph(nn.Module):
-    """(image, MiniLM token features, mask) -> (condition, presence probability)."""
+    """(image, MiniLM token features, mask) -> (condition, presence probability, the
+    consistency and score networks' condition features)."""
 
     def __init__(self, model: LLGD) -> None:
         super().__init__()
-        self.encoder = model.encoder
+        self.encoder, self.consistency, self.score = model.encoder, model.consistency, model.score
 
     def forward(self, image, text_features, attention_mask):
         y, presence, _ = self.encoder(image, text_features, attention_mask)
-        return y, torch.sigmoid(presence)
+        return y, torch.sigmoid(presence), self.consistency.condition_features(y), self.score.condition_features(y)
+
+
+class StepGraph(nn.Module):
+    """A network's ``step``: (x_t, t, its condition features) -> its output."""
+
+    def __init__(self, network: nn.Module) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, x_t, t, features):
+        return self.network.step(x_t, t, features)
 
 
 GRAPHS = {
     "text": Graph(file="text.onnx", inputs=["input_ids", "attention_mask"], outputs=["text_features"]),
-    "encoder": Graph(file="encoder.onnx", inputs=["image", "text_features", "attention_mask"], outputs=["condition", "presence"]),
-    "consistency": Graph(file="consistency.onnx", inputs=["x_t", "t", "condition"], outputs=["x0"]),
-    "score": Graph(file="score.onnx", inputs=["x_t", "t", "condition"], outputs=["score"]),
+    "encoder": Graph(file="encoder.onnx", inputs=["image", "text_features", "attention_mask"],
+                     outputs=["condition", "presence", "consistency_condition", "score_condition"]),
+    "consistency": Graph(file="consistency.onnx", inputs=["x_t", "t", "consistency_condition"], outputs=["x0"]),
+    "score": Graph(file="score.onnx", inputs=["x_t", "t", "score_condition"], outputs=["score"]),
 }
 
 
@@ -80,15 +96,17 @@ def export_graphs(model: LLGD, text: TextEncoder, out: Path) -> None:
     tokens = {0: "batch", 1: "tokens"}
     _export(text, (ids, mask), GRAPHS["text"], out, {"input_ids": tokens, "attention_mask": tokens, "text_features": tokens})
     _export(EncoderGraph(model), (image, text(ids, mask), mask), GRAPHS["encoder"], out, {
-        "image": {0: "batch"}, "text_features": tokens, "attention_mask": tokens,
-        "condition": {0: "batch"}, "presence": {0: "batch"},
+        "image": {0: "batch"}, "text_features": tokens, "attention_mask": tokens, "condition": {0: "batch"},
+        "presence": {0: "batch"}, "consistency_condition": {0: "batch"}, "score_condition": {0: "batch"},
     })
     # Traced with one (t, condition) row for three x_t rows: nothing in the graph may tie the
     # two batch sizes together, so both R = 1 (shared) and R = B run (the parity checks both).
     x, t, y = torch.zeros(3, 6), torch.full((1,), 500.0), torch.zeros(1, d)
-    axes = {"x_t": {0: "batch"}, "x0": {0: "batch"}, "score": {0: "batch"}, "t": {0: "rows"}, "condition": {0: "rows"}}
-    _export(model.consistency, (x, t, y), GRAPHS["consistency"], out, axes)
-    _export(model.score, (x, t, y), GRAPHS["score"], out, axes)
+    axes = {"x_t": {0: "batch"}, "x0": {0: "batch"}, "score": {0: "batch"}, "t": {0: "rows"},
+            "consistency_condition": {0: "rows"}, "score_condition": {0: "rows"}}
+    with torch.no_grad():
+        _export(StepGraph(model.consistency), (x, t, model.consistency.condition_features(y)), GRAPHS["consistency"], out, axes)
+        _export(StepGraph(model.score), (x, t, model.score.condition_features(y)), GRAPHS["score"], out, axes)
 
 
 def build_manifest(model: LLGD, time_points: dict[int, list[float]], out: Path, training: dict, evaluation: dict, parity: dict, version: str) -> Manifest:

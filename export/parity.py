@@ -35,8 +35,9 @@ def evaluation_samples(count: int) -> list:
     return out
 
 
-def decisions(bundle: Bundle, samples, condition: np.ndarray, steps: int, seed: int = 0) -> tuple[list[bool], np.ndarray]:
-    vectors = bundle.sample(condition, "consistency", steps, np.random.default_rng(seed))
+def decisions(bundle: Bundle, samples, features: np.ndarray, steps: int, seed: int = 0) -> tuple[list[bool], np.ndarray]:
+    """Success of one consistency sample per sample, from their ``Condition.consistency`` rows."""
+    vectors = bundle.sample(features, "consistency", steps, np.random.default_rng(seed))
     flags = [is_success(bundle.to_image(v[None], (s.image.shape[1], s.image.shape[0]))[0], s.grasps) for v, s in zip(vectors, samples)]
     return flags, vectors
 
@@ -49,7 +50,10 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
     report: dict = {"tolerance": TOLERANCE}
 
     # Random inputs, at batch sizes 1, 3 and 64.
-    diffs = {"text_features": 0.0, "condition": 0.0, "presence": 0.0, "x0": 0.0, "score": 0.0}
+    diffs = dict.fromkeys(("text_features", "condition", "presence", "x0", "x0_shared"), 0.0)
+    # relative to their scale (1 + max |value|): the condition features and the score are
+    # larger than the unit-scale outputs, and carry the condition's error scaled up
+    diffs |= dict.fromkeys(("condition_features_relative", "score_relative", "score_shared_relative"), 0.0)
     for b in (1, 3, 64):
         image = rng.standard_normal((b, 3, size, size)).astype(np.float32)
         ids = np.concatenate([np.full((b, 1), 101), rng.integers(1000, 29000, (b, 10)), np.full((b, 1), 102)], 1)
@@ -58,26 +62,24 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
         with torch.no_grad():
             feats = text(torch.from_numpy(ids), torch.from_numpy(mask))
             y, p, _ = model.encoder(torch.from_numpy(image), feats, torch.from_numpy(mask))
-        cond, pres = bundle.run_encoder(image, ids, mask)  # text.onnx, then encoder.onnx
+            fc, fs = model.consistency.condition_features(y), model.score.condition_features(y)
+        enc = bundle.run_encoder(image, ids, mask)  # text.onnx, then encoder.onnx
         diffs["text_features"] = max(diffs["text_features"], _max_diff(bundle.text_features(ids, mask), feats))
-        diffs["condition"] = max(diffs["condition"], _max_diff(cond, y))
-        diffs["presence"] = max(diffs["presence"], _max_diff(pres, torch.sigmoid(p)))
+        diffs["condition"] = max(diffs["condition"], _max_diff(enc.condition, y))
+        diffs["presence"] = max(diffs["presence"], _max_diff(enc.presence, torch.sigmoid(p)))
+        diffs["condition_features_relative"] = max(diffs["condition_features_relative"], *(
+            _max_diff(ort, ref) / (1 + float(ref.abs().max())) for ort, ref in ((enc.consistency, fc), (enc.score, fs))))
         x = rng.standard_normal((b, 6)).astype(np.float32)
         t = rng.uniform(model.schedule.eps, model.schedule.T, b).astype(np.float32)
-        c = rng.standard_normal((b, d)).astype(np.float32)
-        with torch.no_grad():
-            f = model.consistency(torch.from_numpy(x), torch.from_numpy(t), torch.from_numpy(c)).numpy()
-            s = model.score(torch.from_numpy(x), torch.from_numpy(t), torch.from_numpy(c)).numpy()
-        diffs["x0"] = max(diffs["x0"], _max_diff(bundle.f(x, t, c), f))
-        diffs["score_relative"] = max(diffs.get("score_relative", 0.0), _max_diff(bundle.s(x, t, c), s) / (1 + float(np.abs(s).max())))
-        diffs.pop("score", None)
-        # one (t, condition) row shared by all b rows of x_t, as the service calls them (format 3)
-        shared = (torch.from_numpy(x), torch.from_numpy(t[:1]), torch.from_numpy(c[:1]))
-        with torch.no_grad():
-            f1, s1 = model.consistency(*shared).numpy(), model.score(*shared).numpy()
-        diffs["x0_shared"] = max(diffs.get("x0_shared", 0.0), _max_diff(bundle.f(x, t[:1], c[:1]), f1))
-        diffs["score_shared_relative"] = max(diffs.get("score_shared_relative", 0.0),
-                                             _max_diff(bundle.s(x, t[:1], c[:1]), s1) / (1 + float(np.abs(s1).max())))
+        c = torch.from_numpy(rng.standard_normal((b, d)).astype(np.float32))
+        # a row each, then one (t, condition) row shared by all b rows of x_t, as the service calls them
+        for rows, x0_key, score_key in ((b, "x0", "score_relative"), (1, "x0_shared", "score_shared_relative")):
+            with torch.no_grad():
+                args = (torch.from_numpy(x), torch.from_numpy(t[:rows]), c[:rows])
+                f, score = model.consistency(*args).numpy(), model.score(*args).numpy()
+                cf, sf = model.consistency.condition_features(c[:rows]).numpy(), model.score.condition_features(c[:rows]).numpy()
+            diffs[x0_key] = max(diffs[x0_key], _max_diff(bundle.f(x, t[:rows], cf), f))
+            diffs[score_key] = max(diffs[score_key], _max_diff(bundle.s(x, t[:rows], sf), score) / (1 + float(np.abs(score).max())))
     report["random"] = diffs
 
     # Real samples: the same model inputs (the service's preprocessing and tokens) and the
@@ -97,7 +99,7 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
     for steps in PARITY_STEPS:
         predictor.time_points[steps] = bundle.time_points(steps)
         torch_vec = predictor.sample_vectors(y.numpy(), "consistency", steps, 0)  # same noise
-        flags_ort, ort_vec = decisions(bundle, samples, enc.condition, steps)
+        flags_ort, ort_vec = decisions(bundle, samples, enc.consistency, steps)
         flags_torch = [is_success(g, s.grasps) for g, s in zip(
             (bundle.to_image(v[None], (s.image.shape[1], s.image.shape[0]))[0] for v, s in zip(torch_vec, samples)), samples)]
         real[f"x0_{steps}_steps"] = _max_diff(ort_vec, torch_vec)
@@ -105,9 +107,11 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
                              "success_onnx": float(np.mean(flags_ort)), "success_torch": float(np.mean(flags_torch))}
     report["real"] = real
     report["decisions"] = agree
-    checks = ([diffs[k] for k in ("text_features", "condition", "presence", "x0", "x0_shared")] + [real["condition"], real["presence"]]
+    checks = ([diffs[k] for k in ("text_features", "condition", "presence", "x0", "x0_shared")]
+              + [real["condition"], real["presence"]]
               + [real[f"x0_{s}_steps"] for s in PARITY_STEPS])
-    report["passed"] = bool(max(checks) <= TOLERANCE and max(diffs["score_relative"], diffs["score_shared_relative"]) <= TOLERANCE
+    relative = max(diffs[k] for k in ("condition_features_relative", "score_relative", "score_shared_relative"))
+    report["passed"] = bool(max(checks) <= TOLERANCE and relative <= TOLERANCE
                             and all(a["same"] == a["n"] for a in agree.values()))
     log(f"parity: random {diffs}; real {real}; decisions {agree}; passed {report['passed']}")
     return report
@@ -173,9 +177,9 @@ INT8_STEPS = (1, 3, 10)
 def success_by_steps(bundle: Bundle, samples, steps_list=INT8_STEPS, chunk: int = 100) -> dict[int, float]:
     """Success at each step count, one hypothesis a sample, the same noise for every bundle
     (the encoder runs in chunks: a batch of thousands of images would take gigabytes)."""
-    condition = np.concatenate([bundle.encode([s.image for s in samples[i:i + chunk]], [s.prompt for s in samples[i:i + chunk]]).condition
-                                for i in range(0, len(samples), chunk)])
-    return {steps: float(np.mean(decisions(bundle, samples, condition, steps)[0])) for steps in steps_list}
+    features = np.concatenate([bundle.encode([s.image for s in samples[i:i + chunk]], [s.prompt for s in samples[i:i + chunk]]).consistency
+                               for i in range(0, len(samples), chunk)])
+    return {steps: float(np.mean(decisions(bundle, samples, features, steps)[0])) for steps in steps_list}
 
 
 def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:

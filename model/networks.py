@@ -267,18 +267,31 @@ class GraspMLP(nn.Module):
         )
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """x_t (B, G); t (R,) or (R, 1) and y (R, D) with R = B, or R = 1 for one (t, y) shared by
-        all B rows (the service's K hypotheses of one request).
+        """x_t (B, G); t (R,) or (R, 1) and y (R, D) with R = B, or R = 1 for one (t, y)
+        shared by all B rows (the service's K hypotheses of one request)."""
+        return self.step(x_t, t, self.condition_features(y))
 
-        The first head layer on [x features, t features, y features] is applied as the
-        sum of its three column blocks, the same map as on their concatenation: the t and
-        y blocks then run on R rows and broadcast, so a shared condition costs one row."""
-        h = self.head[0].in_features // 4  # the x and t features' width; y's is 2h
+    # The first head layer on [x features, t features, y features] is applied as the sum of
+    # its three column blocks, the same map as on their concatenation. The y block depends
+    # on the condition alone, so a sampler computes it once (``condition_features``) and
+    # each step adds it (``step``): the bundle's encoder.onnx does the first, its
+    # consistency.onnx and score.onnx the second.
+
+    def condition_features(self, y: torch.Tensor) -> torch.Tensor:
+        """(R, h): y_net(y) through the head's y columns, with the head's bias."""
         w = self.head[0].weight
-        first = (F.linear(self.x_net(x_t), w[:, :h])
-                 + F.linear(self.t_net(time_embedding(t, 64, self.T)), w[:, h:2 * h])
-                 + F.linear(self.y_net(y), w[:, 2 * h:], self.head[0].bias))
+        return F.linear(self.y_net(y), w[:, 2 * self._part:], self.head[0].bias)
+
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """The MLP from x_t (B, G), t (R,) and ``condition_features`` (R, h), R = B or 1."""
+        h, w = self._part, self.head[0].weight
+        first = (F.linear(self.x_net(x_t), w[:, :h]) + F.linear(self.t_net(time_embedding(t, 64, self.T)), w[:, h:2 * h])
+                 + features)
         return self.head[1:](first)
+
+    @property
+    def _part(self) -> int:
+        return self.head[0].in_features // 4  # the x and t features' width; y's is twice it
 
 
 class ConsistencyNet(nn.Module):
@@ -292,13 +305,26 @@ class ConsistencyNet(nn.Module):
 
     def forward(self, x_t, t, y):
         """x_t (B, G), t (R,), y (R, D), R = B or 1 (``GraspMLP.forward``)."""
+        return self.step(x_t, t, self.condition_features(y))
+
+    def condition_features(self, y):
+        """(R, h [+ 2]): what ``step`` reads of y: F_θ's condition block, and with ``coords``
+        the attention centre (y's last two entries)."""
+        features = self.F.condition_features(y)
+        return torch.cat([features, y[:, -2:]], -1) if self.coords else features
+
+    def step(self, x_t, t, features):
+        """f_θ from x_t (B, G), t (R,) and ``condition_features`` (R, ·)."""
         t = t.float().unsqueeze(-1)
         c_skip = self.schedule.c_skip(t)
-        f = c_skip * x_t + self.schedule.c_out(t) * self.F(x_t, t, y)
+        centre = features[:, -2:]
+        if self.coords:
+            features = features[:, :-2]
+        f = c_skip * x_t + self.schedule.c_out(t) * self.F.step(x_t, t, features)
         if self.coords:
             # Away from eps the grasp centre is predicted as an offset from the attention
             # centre: (1 - c_skip) vanishes at eps, so f(x, eps, y) = x still holds exactly.
-            f = f + (1.0 - c_skip) * F.pad(y[:, -2:], (0, GRASP_VECTOR_SIZE - 2))
+            f = f + (1.0 - c_skip) * F.pad(centre, (0, GRASP_VECTOR_SIZE - 2))
         return f
 
 
@@ -312,7 +338,14 @@ class ScoreNet(nn.Module):
         self.net = GraspMLP(cfg, condition_size, schedule.T)
 
     def forward(self, x_t, t, y):
-        eps_hat = self.net(x_t, t, y)
+        return self.step(x_t, t, self.condition_features(y))
+
+    def condition_features(self, y):
+        """(R, h): what ``step`` reads of y (``GraspMLP.condition_features``)."""
+        return self.net.condition_features(y)
+
+    def step(self, x_t, t, features):
+        eps_hat = self.net.step(x_t, t, features)
         return -eps_hat / (1.0 - self.schedule.alpha(t.float().unsqueeze(-1))).sqrt()
 
 

@@ -8,8 +8,8 @@ loop. The stages are those of DESIGN.md's "One request, as data":
                 scaled back to the original frame
     preprocess  letterbox/resize + normalise as the manifest says; tokenize the prompt
     encode      text.onnx -> token features, or the text cache's copy for a prompt seen
-                before (the text encoder is frozen); then encoder.onnx once -> condition
-                (1, D) and presence
+                before (the text encoder is frozen); then encoder.onnx once -> presence and
+                the condition as the sampler's network reads it (one row)
     denoise     K = LLGD_HYPOTHESES noise draws in ONE batch sharing the one condition
                 row, Algorithm 1 (or the teacher ODE) -> (K, 6) vectors -> rectangles in
                 the original image -> merged and ranked (see merge), all as arrays
@@ -27,7 +27,7 @@ import numpy as np
 
 from . import imaging
 from .merge import Ranked, merge_rects
-from .runtime import Bundle
+from .runtime import Bundle, Condition
 from .text_cache import TextCache
 
 
@@ -60,10 +60,10 @@ class Engine:
         self.max_pixels = max_pixels
         self.texts = TextCache(bundle.text_features, text_cache_size)  # the frozen text encoder's outputs
 
-    def condition(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """(condition (1, D), presence (1,), whether the text features were cached)."""
+    def condition(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> tuple[Condition, bool]:
+        """(encoder.onnx's outputs for one pair, whether the text features were cached)."""
         features, cached = self.texts.features(ids, mask)
-        return (*self.bundle.run_condition(images, features, mask), cached)
+        return self.bundle.run_condition(images, features, mask), cached
 
     def run(self, data: bytes, prompt: str, steps: int, num_grasps: int, seed: int, sampler: str) -> Answer:
         b, clock = self.bundle, time.perf_counter
@@ -80,10 +80,10 @@ class Engine:
         ms["preprocess"] = (clock() - t) * 1e3
 
         t = clock()
-        condition, presence, cached = self.condition(images, ids, mask)  # (1, D), (1,)
-        if not (np.isfinite(presence).all() and np.isfinite(condition).all()):
+        condition, cached = self.condition(images, ids, mask)  # one row each
+        if not (np.isfinite(condition.presence).all() and np.isfinite(condition.for_sampler(sampler)).all()):
             raise RuntimeError("the encoder returned non-finite values")  # a model fault: a 500, logged
-        p = float(np.clip(presence.reshape(-1)[0], 0.0, 1.0))
+        p = float(np.clip(condition.presence.reshape(-1)[0], 0.0, 1.0))
         ms["encode"] = (clock() - t) * 1e3
 
         t = clock()
@@ -94,12 +94,13 @@ class Engine:
         ms["denoise"] = (clock() - t) * 1e3
         return Answer(p, found, ranked, (w * factor, h * factor), truncated[0], ms, cached)
 
-    def hypotheses_in_image(self, condition: np.ndarray, sampler: str, steps: int, seed: int,
+    def hypotheses_in_image(self, condition: Condition, sampler: str, steps: int, seed: int,
                             image_size: tuple[int, int], factor: int = 1) -> np.ndarray:
         """(K, 5) sampled rectangles in the original image, in sampling order (the seed fixes
         it); ``image_size`` is the decoded image's, 1 / ``factor`` of the original's."""
-        # K noise draws of the one condition row (1, D): the graphs broadcast it (format 3)
-        vectors = self.bundle.sample(condition, sampler, steps, np.random.default_rng(seed), self.hypotheses)  # (K, 6)
+        # K noise draws of the one condition row: the graphs broadcast it (format 3)
+        features = condition.for_sampler(sampler)
+        vectors = self.bundle.sample(features, sampler, steps, np.random.default_rng(seed), self.hypotheses)  # (K, 6)
         vectors = vectors[np.isfinite(vectors).all(axis=1)]  # a diverged draw is dropped, not a 500
         rects = self.bundle.rects_in_image(vectors, image_size)
         if factor != 1:  # pixel i of the decoded image is pixels [factor i, factor (i + 1)) of the original
@@ -115,6 +116,6 @@ class Engine:
         cv2.circle(image, (w // 2, h // 2), max(1, h // 6), (40, 40, 200), -1)
         _, jpeg = cv2.imencode(".jpg", image)
         self.run(jpeg.tobytes(), "grasp the red mug by its handle", steps, 1, 0, "consistency")
-        condition = self.bundle.encode([image], ["warm up"]).condition
+        condition = self.bundle.encode([image], ["warm up"])
         self.hypotheses_in_image(condition, "consistency", steps, 0, (w, h))  # even below min_presence
         self.hypotheses_in_image(condition, "ode", 1, 0, (w, h))

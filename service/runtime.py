@@ -27,10 +27,27 @@ def _runner(session) -> Callable[[dict[str, np.ndarray]], list[np.ndarray]]:
     return lambda feed: inner.run(names, feed, None)
 
 
+SAMPLERS = ("consistency", "ode")
+
+
 @dataclass
-class Encoded:
-    condition: np.ndarray  # (B, D)
+class Condition:
+    """encoder.onnx's outputs for B (image, prompt) pairs."""
+
+    condition: np.ndarray  # (B, D): y, the fusion's condition
     presence: np.ndarray  # (B,) probability that the prompt's target is in the image
+    consistency: np.ndarray  # (B, Hc): what consistency.onnx reads of y
+    score: np.ndarray  # (B, Hs): what score.onnx reads of y
+
+    def for_sampler(self, sampler: str) -> np.ndarray:
+        """The condition features ``Bundle.sample`` takes for ``sampler``."""
+        if sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {sampler!r}; choose 'consistency' or 'ode'")
+        return self.consistency if sampler == "consistency" else self.score
+
+
+@dataclass
+class Encoded(Condition):
     truncated: list[bool]  # whether each prompt was cut at the manifest's max_tokens
 
 
@@ -94,28 +111,29 @@ class Bundle:
 
     def encode(self, images: Sequence[np.ndarray], prompts: Sequence[str]) -> Encoded:
         ids, mask, truncated = self.tokens(prompts)
-        condition, presence = self.run_encoder(self.model_images(images), ids, mask)
-        return Encoded(condition, presence, truncated)
+        c = self.run_encoder(self.model_images(images), ids, mask)
+        return Encoded(c.condition, c.presence, c.consistency, c.score, truncated)
 
     def text_features(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """(B, L, 384) token features of the frozen text encoder."""
         return self._run_text({"input_ids": ids, "attention_mask": mask})[0]
 
-    def run_condition(self, images: np.ndarray, features: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(condition (B, D), presence (B,)) from images and text features."""
-        condition, presence = self._run_encoder({"image": images, "text_features": features, "attention_mask": mask})
-        return condition, presence
+    def run_condition(self, images: np.ndarray, features: np.ndarray, mask: np.ndarray) -> Condition:
+        """encoder.onnx on images and text features."""
+        return Condition(*self._run_encoder({"image": images, "text_features": features, "attention_mask": mask}))
 
-    def run_encoder(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(condition (B, D), presence (B,)) from model-ready arrays (``model_images``,
-        ``tokens``): ``encode`` in parts, so the service can time each one."""
+    def run_encoder(self, images: np.ndarray, ids: np.ndarray, mask: np.ndarray) -> Condition:
+        """text.onnx then encoder.onnx on model-ready arrays (``model_images``, ``tokens``):
+        ``encode`` in parts, so the service can time each one."""
         return self.run_condition(images, self.text_features(ids, mask), mask)
 
-    def f(self, x_t: np.ndarray, t: np.ndarray, condition: np.ndarray) -> np.ndarray:
-        return self._run_consistency({"x_t": x_t, "t": t, "condition": condition})[0]
+    def f(self, x_t: np.ndarray, t: np.ndarray, features: np.ndarray) -> np.ndarray:
+        """f_θ(x_t, t, y) from y's ``Condition.consistency`` features (R rows, R = B or 1)."""
+        return self._run_consistency({"x_t": x_t, "t": t, "consistency_condition": features})[0]
 
-    def s(self, x_t: np.ndarray, t: np.ndarray, condition: np.ndarray) -> np.ndarray:
-        return self._run_score({"x_t": x_t, "t": t, "condition": condition})[0]
+    def s(self, x_t: np.ndarray, t: np.ndarray, features: np.ndarray) -> np.ndarray:
+        """s_φ(x_t, t, y) from y's ``Condition.score`` features."""
+        return self._run_score({"x_t": x_t, "t": t, "score_condition": features})[0]
 
     def time_points(self, steps: int) -> list[float]:
         points = self.manifest.time_points.get(steps)
@@ -127,15 +145,16 @@ class Bundle:
         """The time points ``sample`` uses (``core.sampler.time_points_for``)."""
         return time_points_for(steps, self.manifest.time_points, self.schedule)
 
-    def sample(self, condition: np.ndarray, sampler: str, steps: int, rng: np.random.Generator,
+    def sample(self, features: np.ndarray, sampler: str, steps: int, rng: np.random.Generator,
                batch: int | None = None) -> np.ndarray:
-        """(B, G) grasp vectors in the model-input frame: ``batch`` samples of one shared
-        condition row (1, D), or one per row of ``condition`` (B, D) when ``batch`` is None."""
+        """(B, G) grasp vectors in the model-input frame from the sampler's condition features
+        (``Condition.for_sampler``): ``batch`` samples of one shared row (1, H), or one per
+        row (B, H) when ``batch`` is None."""
         size = self.manifest.encoding.size
         if sampler == "consistency":
-            return consistency_sample(self.f, condition, self.points(steps), self.schedule, rng, size, batch)
+            return consistency_sample(self.f, features, self.points(steps), self.schedule, rng, size, batch)
         if sampler == "ode":
-            return ode_sample(self.s, condition, steps, self.schedule, rng, size, batch)
+            return ode_sample(self.s, features, steps, self.schedule, rng, size, batch)
         raise ValueError(f"unknown sampler {sampler!r}; choose 'consistency' or 'ode'")
 
     def to_image(self, vectors: np.ndarray, image_size: tuple[int, int]) -> list[Grasp]:

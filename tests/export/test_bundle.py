@@ -59,9 +59,10 @@ def test_dynamic_batch_sizes(bundle_dir, batch):
     enc = b.encode(images, prompts[:batch])
     assert enc.condition.shape == (batch, b.manifest.condition_size) and enc.presence.shape == (batch,)
     assert np.all((enc.presence >= 0) & (enc.presence <= 1))
-    x0 = b.sample(enc.condition, "consistency", 3, rng)
+    assert enc.consistency.shape[0] == batch and enc.score.shape[0] == batch
+    x0 = b.sample(enc.for_sampler("consistency"), "consistency", 3, rng)
     assert x0.shape == (batch, 6) and np.isfinite(x0).all()
-    assert b.sample(enc.condition, "ode", 4, rng).shape == (batch, 6)
+    assert b.sample(enc.for_sampler("ode"), "ode", 4, rng).shape == (batch, 6)
 
 
 @pytest.mark.parametrize("batch", [1, 5, 64])
@@ -70,16 +71,17 @@ def test_one_condition_row_is_broadcast_over_the_batch(bundle_dir, batch):
     x_t, with the answer of that row repeated; the parity report checked it against torch."""
     b = Bundle(bundle_dir)
     rng = np.random.default_rng(batch)
+    enc = b.encode([rng.integers(0, 255, (50, 70, 3), dtype=np.uint8)], ["grasp the red mug by its handle"])
     x = rng.standard_normal((batch, 6)).astype(np.float32)
-    c = rng.standard_normal((1, b.manifest.condition_size)).astype(np.float32)
     t = np.array([640.0], np.float32)
-    for net in (b.f, b.s):
-        np.testing.assert_allclose(net(x, t, c), net(x, np.repeat(t, batch), np.repeat(c, batch, 0)), atol=1e-5)
-    shared = b.sample(c, "consistency", 3, np.random.default_rng(0), batch)
-    repeated = b.sample(np.repeat(c, batch, 0), "consistency", 3, np.random.default_rng(0))
+    for net, features in ((b.f, enc.consistency), (b.s, enc.score)):
+        assert features.shape[0] == 1
+        np.testing.assert_allclose(net(x, t, features), net(x, np.repeat(t, batch), np.repeat(features, batch, 0)), atol=1e-5)
+    shared = b.sample(enc.consistency, "consistency", 3, np.random.default_rng(0), batch)
+    repeated = b.sample(np.repeat(enc.consistency, batch, 0), "consistency", 3, np.random.default_rng(0))
     np.testing.assert_allclose(shared, repeated, atol=1e-5)
     random = b.manifest.parity["random"]
-    assert random["x0_shared"] <= 1e-4 and random["score_shared_relative"] <= 1e-4
+    assert max(random["x0_shared"], random["score_shared_relative"], random["condition_features_relative"]) <= 1e-4
 
 
 @pytest.mark.parametrize("name", ["text.onnx", "encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json"])
@@ -145,7 +147,7 @@ def test_the_bundle_runs_without_torch(bundle_dir):
         from service.runtime import Bundle
         b = Bundle({str(bundle_dir)!r})
         enc = b.encode([np.full((60, 90, 3), 120, np.uint8)], ["grasp the mug"])
-        x0 = b.sample(enc.condition, "consistency", 3, np.random.default_rng(0))
+        x0 = b.sample(enc.consistency, "consistency", 3, np.random.default_rng(0))
         g = b.to_image(x0, (90, 60))[0]
         assert not any(m.split(".")[0] in ("torch", "transformers", "sentence_transformers") for m in sys.modules)
         print("ok", g.width > 0)

@@ -116,8 +116,8 @@ def test_rectangles_are_in_the_original_non_square_frame(client, bundle, encoded
         assert 0 <= g["x"] <= width and 0 <= g["y"] <= height
     # the same computation through the library, by hand: the answer is it, in these pixels
     rgb = decode(image, 25_000_000)
-    condition = bundle.encode([rgb], [PROMPT]).condition
-    vectors = bundle.sample(np.repeat(condition, 8, axis=0), "consistency", 3, np.random.default_rng(5))
+    features = bundle.encode([rgb], [PROMPT]).consistency
+    vectors = bundle.sample(features, "consistency", 3, np.random.default_rng(5), 8)
     expected = merge_rects(inside(bundle.rects_in_image(vectors, (width, height)), width, height), 8)
     got = [(g["x"], g["y"], g["width"], g["height"], g["angle"], g["score"]) for g in a["grasps"]]
     assert got == [(r.grasp.x, r.grasp.y, r.grasp.width, r.grasp.height, r.grasp.angle, r.score) for r in expected]
@@ -132,8 +132,8 @@ def test_a_photo_sized_jpeg_is_decoded_small_and_answered_in_its_own_pixels(clie
     assert a["image"] == {"width": 640, "height": 480}
     rgb, factor = decode_scaled(image, 25_000_000, lambda w, h: bundle.transform((w, h)).resized_size)
     assert factor > 1 and rgb.shape == (480 // factor, 640 // factor, 3)
-    condition = bundle.encode([rgb], [PROMPT]).condition
-    vectors = bundle.sample(np.repeat(condition, 8, axis=0), "consistency", 3, np.random.default_rng(5))
+    features = bundle.encode([rgb], [PROMPT]).consistency
+    vectors = bundle.sample(features, "consistency", 3, np.random.default_rng(5), 8)
     rects = bundle.rects_in_image(vectors, (640 // factor, 480 // factor))
     rects[:, :4] *= factor
     expected = merge_rects(inside(rects, 640, 480), 8)
