@@ -317,9 +317,8 @@ class ConsistencyNet(nn.Module):
         """f_θ from x_t (B, G), t (R,) and ``condition_features`` (R, ·)."""
         t = t.float().unsqueeze(-1)
         c_skip = self.schedule.c_skip(t)
-        centre = features[:, -2:]
         if self.coords:
-            features = features[:, :-2]
+            features, centre = features[:, :-2], features[:, -2:]
         f = c_skip * x_t + self.schedule.c_out(t) * self.F.step(x_t, t, features)
         if self.coords:
             # Away from eps the grasp centre is predicted as an offset from the attention
