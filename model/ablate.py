@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> None:
             f"run_dir={run}", f"max_minutes={args.minutes}", "eval_every_minutes=1000", "tune_steps=3"])
         print(f"== {name}: {' '.join(overrides) or 'defaults'}", file=sys.stderr, flush=True)
         weights = train(cfg)
-        results[name] = {"overrides": overrides, "minutes": args.minutes, "samples": args.samples} | score(weights, text, args.samples)
+        results[name] = ({"overrides": overrides, "minutes": cfg.max_minutes, "max_steps": cfg.max_steps, "samples": args.samples}
+                         | score(weights, text, args.samples))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))
     print("| arm | test_seen | test_unseen | H |\n| --- | --- | --- | --- |")
