@@ -158,6 +158,8 @@ def tune_time_points(predictor: Predictor, samples: list, steps_list, seeds=(0, 
         last = best_points[-1]
         candidates = {round(float(t), 2) for t in np.concatenate([grid, np.geomspace(last, schedule.eps * 1.01, 6)])}
         candidates.add(round(last * 0.995, 2))
+        mid = (last + schedule.eps) / 2  # a candidate always remains, however close to eps the last point is
+        candidates.add(round(mid, 2) if schedule.eps < round(mid, 2) < last else mid)
         options = [(score(best_points + [t]), t) for t in sorted(candidates) if schedule.eps < t < last]
         best, t = max(options)  # ties: the larger t
         best_points = best_points + [t]

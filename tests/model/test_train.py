@@ -116,6 +116,35 @@ def test_time_point_tuning_extends_schedules(trained):
         check_time_points(chosen[steps], model.schedule)
 
 
+def test_time_point_tuning_that_prefers_eps_still_extends_every_schedule():
+    """A validation score that rewards the last point nearest eps drives the tuner to the
+    edge (1.01 for eps = 1, the grid's lowest), where no rounded candidate is left below:
+    it must still find one (the midpoint) for every longer schedule."""
+    from types import SimpleNamespace
+
+    from core.grasp import Grasp
+    from core.schedule import NoiseSchedule
+
+    samples = [s for s in SyntheticDataset("train", 8, seed=11) if s.present]
+
+    class NearEps:  # the model's stand-in: a right grasp when the schedule ends near eps
+        model = SimpleNamespace(schedule=NoiseSchedule())
+        time_points: dict = {}
+
+        def condition(self, present):
+            return None
+
+        def predict(self, present, sampler, steps, seed, condition=None):
+            near = self.time_points[steps][-1] < 1.05
+            return [s.grasps[0] if near else Grasp(-500.0, -500.0, 1.0, 1.0, 0.0) for s in present]
+
+    chosen = tune_time_points(NearEps(), samples, (6,), seeds=(0,), log=lambda m: None)
+    assert sorted(chosen) == [1, 2, 3, 4, 5, 6]
+    for steps in range(2, 7):
+        check_time_points(chosen[steps], NoiseSchedule())
+        assert chosen[steps][: steps - 1] == chosen[steps - 1]
+
+
 def test_tune_rewrites_the_time_points_of_a_weights_file(trained, tmp_path):
     from model.tune import main as tune_main
 
