@@ -88,10 +88,6 @@ class NoiseSchedule:
         a = self.alpha(t)
         return _sqrt(a) * x0 + _sqrt(1.0 - a) * z
 
-    def noise_to_signal(self, t: Any) -> Any:
-        a = self.alpha(t)
-        return (1.0 - a) / a
-
     def _scalings(self, t: Any) -> tuple[Any, Any, Any]:
         """(d(t), alpha_eps / alpha_t, whether t <= eps), from d = exp(-rho_t) - exp(-rho_eps)
         (s2 = 1 / alpha - 1) with eps's terms as constants: the fewest operations, since an
