@@ -39,7 +39,7 @@ def pairwise_merge(grasps, num_grasps):
 def run(bundle_dir: Path, hypotheses=(1, 16, 64), steps_list=(1, 3, 10), repeats: int = 30) -> dict:
     from service.engine import Engine
     from core.grasp import grasps_of
-    from service.merge import merge, merge_rects
+    from core.merge import merge, merge_rects
     from service.runtime import Bundle
 
     image, _, prompt = scene()

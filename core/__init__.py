@@ -1,5 +1,5 @@
 """LLGD's torch-free core: grasp geometry and the success metric, the model's grasp vector,
-the image <-> model-input map. Training, export and the service all import it; it needs
+the image <-> model-input map, the noise schedule and samplers, the merge of K hypotheses. Training, export and the service all import it; it needs
 numpy only."""
 
 from .encoding import GRASP_VECTOR_SIZE, GraspEncoding, InputTransform

@@ -9,7 +9,9 @@ Writes ``{"rows": [...], "by_part": [...], "by_kind": [...], "presence": [...]}`
   sampler at 1, 3, 10 steps, the teacher PF-ODE at 10, 100, 1000, the regression baseline
   (when given), and ``consistency-swapped`` at 3 steps: each prompt replaced by one that
   names another object of the same scene, scored against the ORIGINAL target (one-object
-  scenes left out), so a model that ignores the prompt scores high there;
+  scenes left out), so a model that ignores the prompt scores high there; and
+  ``consistency-merged`` at 3 steps: the service's answer, the best-ranked grasp of
+  ``core.merge.DEFAULT_HYPOTHESES`` draws merged (the other consistency rows score one draw);
 - ``by_part`` / ``by_kind``: consistency at 3 steps by the part the prompt names
   (``whole`` for none) and, on test_unseen, by what the sample holds out;
 - ``presence``: accuracy (at probability 0.5) and AUROC of the absent-target decision.
@@ -32,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from core.grasp import is_success
+from core.merge import DEFAULT_HYPOTHESES
 from core.metrics import auroc, harmonic_mean, success_rate
 
 from .data.synthetic import SyntheticDataset
@@ -50,13 +53,17 @@ def _successes(predictor: Predictor, samples, sampler: str, steps, seed: int, co
     return [is_success(p, s.grasps) for p, s in zip(preds, samples)]
 
 
-def latency_ms(predictor: Predictor, samples, sampler: str, steps) -> float:
-    """Median time of one sample at batch 1: prompt features, condition, sampling."""
+def latency_ms(predictor: Predictor, samples, sampler: str, steps, merged: bool = False) -> float:
+    """Median time of one sample at batch 1: prompt features, condition, sampling (and with
+    ``merged``, the service's K draws and their merge)."""
     times = []
     for s in samples[:LATENCY_SAMPLES]:
         predictor.text._cache.pop(s.prompt, None)  # the text encoder runs, as for a new prompt
         start = time.perf_counter()
-        predictor.predict([s], sampler, steps, 0)
+        if merged:
+            predictor.predict_merged([s], steps, 0, DEFAULT_HYPOTHESES)
+        else:
+            predictor.predict([s], sampler, steps, 0)
         times.append(1000 * (time.perf_counter() - start))
     return statistics.median(times)
 
@@ -110,6 +117,9 @@ def evaluate(checkpoint: str, regression: str | None, count: int, seed: int, log
                     for kind in sorted({s.meta["heldout"] for s in present}):
                         kf = [f for f, s in zip(flags, present) if s.meta["heldout"] == kind]
                         by_kind.append({"kind": kind, "split": split, "steps": 3, "success": success_rate(kf), "n": len(kf)})
+        preds = predictor.predict_merged(present, 3, seed, DEFAULT_HYPOTHESES, cond)
+        row("consistency-merged", 3, [is_success(p, s.grasps) for p, s in zip(preds, present)],
+            latency_ms(predictor, present, "consistency", 3, merged=True))
         for steps in ODE_STEPS:
             flags = _successes(predictor, present, "ode", steps, seed, cond)
             row("ode", steps, flags, latency_ms(predictor, present, "ode", steps))

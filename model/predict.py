@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from core.encoding import GRASP_VECTOR_SIZE
-from core.grasp import Grasp
+from core.grasp import Grasp, as_array
+from core.merge import ranked_members
 from core.sampler import consistency_sample, ode_sample, time_points_for
 
 from .data.sample import Sample
@@ -79,3 +80,19 @@ class Predictor:
         vectors = self.sample_vectors(y, sampler, steps, seed)
         size = self.model.cfg.input_size
         return [vectors_to_image(v[None], transform_for(s.image, size))[0] for s, v in zip(samples, vectors)]
+
+    def predict_merged(
+        self, samples: Sequence[Sample], steps: int, seed: int, hypotheses: int,
+        condition: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> list[Grasp]:
+        """The service's answer for each sample: ``hypotheses`` consistency draws, merged
+        (``core.merge``), the best-ranked grasp, in the sample image's own pixels."""
+        y, _ = condition if condition is not None else self.condition(samples)
+        vectors = self.sample_vectors(np.repeat(y, hypotheses, axis=0), "consistency", steps, seed)
+        size = self.model.cfg.input_size
+        out = []
+        for s, v in zip(samples, vectors.reshape(len(samples), hypotheses, -1)):
+            rects = as_array(vectors_to_image(v, transform_for(s.image, size)))
+            best, _ = ranked_members(rects, 1)[0]
+            out.append(Grasp(*rects[best].tolist()))
+        return out

@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from core.merge import Ranked, merge_rects
+
 from . import imaging
-from .merge import Ranked, merge_rects
 from .runtime import Bundle, Condition
 from .text_cache import TextCache
 

@@ -14,6 +14,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from core.merge import DEFAULT_HYPOTHESES
+
 ENV_PREFIX = "LLGD_"
 MIB = 1024 * 1024
 
@@ -42,7 +44,7 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(2, ge=1, le=256)  # requests computing at once
     max_queue: int = Field(16, ge=0, le=100_000)  # requests waiting for a computing slot
     api_key: SecretStr | None = None
-    hypotheses: int = Field(16, ge=1, le=1024)  # noise draws per request, denoised in one batch
+    hypotheses: int = Field(DEFAULT_HYPOTHESES, ge=1, le=1024)  # noise draws per request, denoised in one batch
     # Prompts whose text-encoder output is kept (LRU); 0 = off. An entry is 1.5 KB per token
     # (at most 40 tokens: 61 KB), so 1024 entries stay under 63 MB.
     text_cache_size: int = Field(1024, ge=0, le=1_000_000)

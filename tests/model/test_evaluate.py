@@ -45,6 +45,7 @@ def test_evaluation_json(weights, tmp_path):
             assert 0 <= rows[("ode", steps, split)]["success"] <= 1
         assert rows[("regression", None, split)]["n"] == n_present
         assert rows[("consistency-swapped", 3, split)]["n"] < n_present  # one-object scenes left out
+        assert rows[("consistency-merged", 3, split)]["n"] == n_present
         assert rows[("consistency", 3, split)]["latency_ms"] > 0
     assert {r["split"] for r in result["presence"]} == {"test_seen", "test_unseen"}
     assert all(0 <= r["auroc"] <= 1 and r["n"] == 30 for r in result["presence"])
@@ -60,3 +61,18 @@ def test_swapped_prompts_name_another_object():
     assert kept and len(kept) == len(prompts)
     assert all(len(s.meta["objects"]) > 1 for s in kept)
     assert sum(p != s.prompt for p, s in zip(prompts, kept)) > 0.8 * len(kept)
+
+
+def test_merged_prediction_of_one_draw_is_that_draw(weights):
+    from model.predict import Predictor
+    from model.text import TextFeatures
+    from model.train import load_weights
+
+    model, time_points, _ = load_weights(weights["consistency"])
+    predictor = Predictor(model, TextFeatures(), time_points)
+    samples = [s for s in SyntheticDataset("test_seen", 12) if s.present]
+    single = predictor.predict(samples, "consistency", 3, seed=5)
+    merged = predictor.predict_merged(samples, 3, seed=5, hypotheses=1)
+    for a, b in zip(single, merged):
+        assert abs(a.x - b.x) < 1e-6 and abs(a.y - b.y) < 1e-6 and abs(a.angle - b.angle) < 1e-6
+    assert len(predictor.predict_merged(samples, 3, seed=5, hypotheses=16)) == len(samples)

@@ -20,7 +20,7 @@ from service.app import create_app
 from service.engine import inside
 from service.errors import ApiError
 from service.imaging import decode, decode_scaled
-from service.merge import merge_rects
+from core.merge import merge_rects
 from service.metrics import Metrics
 from service.settings import Settings
 

@@ -1,4 +1,5 @@
-"""Merge the K hypotheses of one request into ranked grasps.
+"""Merge the K hypotheses of one request into ranked grasps: the service's answer, and the
+``consistency-merged`` rows of the model's evaluation.
 
 The rule (also in docs/service.md):
 
@@ -31,6 +32,8 @@ from typing import Sequence
 import numpy as np
 
 from core.grasp import Grasp, as_array, is_success, success_pairs
+
+DEFAULT_HYPOTHESES = 16  # K: the service's default (LLGD_HYPOTHESES), and what evaluation merges
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.grasp import Grasp, is_success
-from service.merge import agree, cluster, merge, representative
+from core.merge import agree, cluster, merge, representative
 
 
 def g(x: float, y: float = 50.0, angle: float = 0.0, w: float = 20.0, h: float = 10.0) -> Grasp:
