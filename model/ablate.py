@@ -30,6 +30,7 @@ ARMS = {
     "no 2-D positions": ["model.positional=false"],
     "no attention-centre coordinates": ["model.coords=false"],
     "no local features": ["model.local=false"],
+    "coupled grasp draw": ["grasp_draw=coupled"],  # x_0 the grasp the noise points to (docs/model.md)
     "regression baseline": ["objective=regression"],
 }
 

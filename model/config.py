@@ -10,6 +10,8 @@ from typing import Any
 
 from .networks import ModelConfig
 
+GRASP_DRAWS = ("coupled", "uniform")
+
 
 @dataclass
 class TrainConfig:
@@ -52,6 +54,12 @@ class TrainConfig:
     presence_weight: float = 0.5
     detection_weighting: bool = True  # λ(t) = min(σ_data² / c_out(t)², cap) in L_detection (else 1)
     detection_weight_cap: float = 4.0
+    # how L_consistency and L_detection pick the grasp x_0 they noise: "uniform" = any of the
+    # target's grasps at random, independently of z (the paper's; the score network always
+    # uses it); "coupled" = the grasp the noise z points to (model.losses.coupled_grasp), an
+    # experiment that did not pay (docs/model.md, "... and the coupled draw")
+    grasp_draw: str = "uniform"
+    coupling_scale: float = 0.5  # the noise's reach in coupled_grasp, in the grasps' RMS spread
     # bookkeeping
     seed: int = 0
     threads: int = 0  # 0: torch's default
@@ -74,7 +82,12 @@ class TrainConfig:
             raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
         if "tune_steps" in d:
             d["tune_steps"] = tuple(d["tune_steps"])
-        return cls(model=model, **d)
+        return cls(model=model, **d).checked()
+
+    def checked(self) -> "TrainConfig":
+        if self.grasp_draw not in GRASP_DRAWS:
+            raise ValueError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
+        return self
 
 
 def _coerce(value: str, current: Any) -> Any:
@@ -109,4 +122,4 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
 
 def load_config(path: str | None, overrides: list[str]) -> TrainConfig:
     cfg = TrainConfig.from_dict(json.loads(Path(path).read_text())) if path else TrainConfig()
-    return apply_overrides(cfg, overrides)
+    return apply_overrides(cfg, overrides).checked()

@@ -27,6 +27,8 @@ class Batch:
     text_mask: torch.Tensor  # (B, L) 0/1
     present: torch.Tensor  # (B,) bool: the prompt's target is in the image
     x0: torch.Tensor  # (B, G) one ground-truth grasp vector per sample (drawn per step)
+    grasps: torch.Tensor  # (B, M, G) all of the target's grasp vectors, zero-padded
+    grasp_mask: torch.Tensor  # (B, M) bool: which rows of ``grasps`` are real
     anchor: torch.Tensor  # (B, 2) the target's grasp centres' mean, in [-1, 1]
 
     def to(self, device: torch.device) -> "Batch":
@@ -45,6 +47,27 @@ def detection_weight(schedule: NoiseSchedule, t: torch.Tensor, cap: float) -> to
     return (schedule.sigma_data / schedule.c_out(t)).pow(2).clamp(max=cap)
 
 
+def coupled_grasp(z: torch.Tensor, grasps: torch.Tensor, mask: torch.Tensor, scale: float = 0.5) -> torch.Tensor:
+    """(B, G): for each row of noise ``z``, the target's grasp it points to: the grasp nearest
+    to m + scale·r·z, with m the grasps' mean and r their RMS distance from it.
+
+    Why: with x_0 drawn independently of z, the minimiser of L_detection where x_t is mostly
+    noise is the mean of the target's grasps, which for a bottle (body, neck, cap) or a
+    hammer (handle, head) lies between its parts, on no grasp at all: f_θ(x_T) learns to
+    ignore x_T and the model is a regression. Coupled, E[x_0 | x_T] is the grasp of x_T's
+    cell: each x_T maps to one real grasp, and the cells of the M grasps share the noise.
+    Trained so for 70 minutes, the network did not learn that map and scored lower than with
+    the uniform draw (docs/model.md), so this is not the default.
+    """
+    m = mask.unsqueeze(-1).float()
+    count = m.sum(1).clamp(min=1.0)
+    mean = (grasps * m).sum(1) / count  # (B, G)
+    rms = (((grasps - mean.unsqueeze(1)) ** 2).sum(-1, keepdim=True) * m).sum(1) / count  # (B, 1)
+    point = mean + scale * rms.sqrt().clamp(min=1e-3) * z
+    d = (point.unsqueeze(1) - grasps).pow(2).sum(-1).masked_fill(~mask, float("inf"))
+    return grasps[torch.arange(len(grasps), device=grasps.device), d.argmin(1)]
+
+
 def objective_losses(
     model: LLGD,
     target_model: LLGD | None,
@@ -53,6 +76,8 @@ def objective_losses(
     grounding_sigma: float,
     detection_weighting: bool = True,
     detection_weight_cap: float = 4.0,
+    grasp_draw: str = "uniform",
+    coupling_scale: float = 0.5,
 ) -> dict[str, torch.Tensor]:
     """All losses of one batch, unweighted; targets of absent prompts only train presence."""
     schedule: NoiseSchedule = model.schedule
@@ -87,6 +112,8 @@ def objective_losses(
     i = torch.randint(0, len(boundaries) - 1, (b,), device=x0.device)
     t_lo, t_hi = boundaries[i], boundaries[i + 1]
     z = torch.randn_like(x0)
+    if grasp_draw == "coupled":  # x_0 follows z (see coupled_grasp); the score network keeps the uniform draw
+        x0 = coupled_grasp(z, batch.grasps[keep], batch.grasp_mask[keep], coupling_scale)
     x_hi = schedule.add_noise(x0, z, t_hi[:, None])
     f_hi = model.consistency(x_hi, t_hi, y)
     with torch.no_grad():

@@ -62,7 +62,8 @@ class Objective(nn.Module):
     def forward(self, batch: Batch, target: LLGD | None) -> dict[str, torch.Tensor]:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16 and batch.image.device.type == "cpu"):
             return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma,
-                                   self.cfg.detection_weighting, self.cfg.detection_weight_cap)
+                                   self.cfg.detection_weighting, self.cfg.detection_weight_cap,
+                                   self.cfg.grasp_draw, self.cfg.coupling_scale)
 
 
 def total_loss(losses: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tensor:
@@ -81,10 +82,12 @@ def make_batch(data: trainset.PackedSet, idx: np.ndarray, rng: np.random.Generat
     text, mask = pad_features([data.text[data.prompt_ids[i]] for i in idx])
     counts = data.counts[idx]
     pick = (rng.random(len(idx)) * np.maximum(counts, 1)).astype(np.int64)
-    x0 = data.grasps[idx, pick]
+    grasps = data.grasps[idx]  # (B, MAX_GRASPS, G), zero past each sample's count
+    x0 = grasps[np.arange(len(idx)), pick]
     return Batch(
         image=images, text=text, text_mask=mask,
         present=torch.from_numpy(data.present[idx] & (counts > 0)), x0=torch.from_numpy(x0),
+        grasps=torch.from_numpy(grasps), grasp_mask=torch.from_numpy(np.arange(grasps.shape[1]) < counts[:, None]),
         anchor=torch.from_numpy(data.anchors[idx]),
     )
 

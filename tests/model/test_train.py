@@ -164,6 +164,13 @@ def test_regression_baseline_trains(tmp_path):
     assert model.objective == "regression" and time_points == {1: [1000.0]}
 
 
+def test_coupled_grasp_draw_trains(tmp_path):
+    run = train(tiny_config(tmp_path, "grasp_draw=coupled", "max_steps=10")).parent
+    rows = [r for r in _log(run) if r["kind"] == "train"]
+    assert len(rows) == 2 and all(np.isfinite(r["detection"]) and np.isfinite(r["consistency"]) for r in rows)
+    assert json.loads((run / "config.json").read_text())["grasp_draw"] == "coupled"
+
+
 def test_ddp_with_two_cpu_processes(tmp_path):
     """torchrun, 2 processes, gloo: both ranks take part and stop together."""
     overrides = TINY + [f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}", "max_steps=10", "threads=1"]
@@ -192,3 +199,26 @@ def test_detection_weight_is_karras_capped():
     big = t > 200
     assert torch.allclose(w[big], (schedule.sigma_data / schedule.c_out(t[big])) ** 2)  # uncapped where it is small
     assert abs(w[-1].item() - 1.0) < 1e-3  # at T, x_T is all noise: λ = 1, as without weighting
+
+
+
+def test_coupled_grasp_gives_each_grasp_a_share_of_the_noise():
+    from model.losses import coupled_grasp
+
+    # two real grasps far apart along x (a bottle's cap and body, say) and one padding row
+    grasps = torch.tensor([[[-0.5, 0.0], [0.5, 0.0], [0.0, 0.0]]]).repeat(4000, 1, 1)
+    mask = torch.tensor([[True, True, False]]).repeat(4000, 1)
+    z = torch.randn(4000, 2, generator=torch.Generator().manual_seed(0))
+    chosen = coupled_grasp(z, grasps, mask)
+    assert torch.equal(chosen, grasps[:, 0] * (z[:, :1] < 0) + grasps[:, 1] * (z[:, :1] >= 0))  # the sign of z's x picks
+    assert 0.45 < (chosen[:, 0] > 0).float().mean() < 0.55  # never the padding row, each half of the noise
+    one = coupled_grasp(z[:3], torch.tensor([[[0.2, 0.3], [0.0, 0.0], [0.0, 0.0]]]).repeat(3, 1, 1),
+                        torch.tensor([[True, False, False]]).repeat(3, 1))
+    assert torch.equal(one, torch.tensor([[0.2, 0.3]]).repeat(3, 1))  # a single grasp whatever the noise
+
+
+def test_grasp_draw_is_checked(tmp_path):
+    with pytest.raises(ValueError, match="grasp_draw"):
+        tiny_config(tmp_path, "grasp_draw=nearest").checked()
+    assert tiny_config(tmp_path, "grasp_draw=coupled").checked().grasp_draw == "coupled"
+    assert TrainConfig().grasp_draw == "uniform"  # the paper's draw is the default
