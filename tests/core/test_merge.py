@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.grasp import Grasp, is_success
+from bench.denoise import pairwise_merge as reference_merge  # the rule written out pair by pair, scalar tests
+from core.grasp import Grasp
 from core.merge import agree, cluster, merge, representative
 
 
@@ -54,24 +55,6 @@ def test_the_representative_agrees_with_the_most_members():
 def test_the_rule_is_deterministic():
     grasps = [g(10 + 3 * i, angle=7 * i) for i in range(16)]
     assert merge(grasps, 16) == merge(list(grasps), 16)
-
-
-def reference_merge(grasps, num_grasps):
-    """The documented rule written out with the scalar criterion, pair by pair."""
-    clusters: list[list[int]] = []
-    for i, x in enumerate(grasps):
-        for c in clusters:
-            if is_success(x, [grasps[c[0]]]):
-                c.append(i)
-                break
-        else:
-            clusters.append([i])
-    clusters.sort(key=len, reverse=True)
-    out = []
-    for c in clusters[:num_grasps]:
-        votes = [sum(1 for j in c if j != i and is_success(grasps[j], [grasps[i]])) for i in c]
-        out.append((grasps[c[votes.index(max(votes))]], len(c) / len(grasps), len(c)))
-    return out
 
 
 def test_the_vectorised_merge_equals_the_rule_on_random_hypotheses():
