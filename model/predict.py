@@ -10,7 +10,7 @@ import torch
 
 from core.encoding import GRASP_VECTOR_SIZE
 from core.grasp import Grasp, as_array
-from core.merge import ranked_members
+from core.merge import merge_rects
 from core.sampler import consistency_sample, ode_sample, time_points_for
 
 from .data.sample import Sample
@@ -90,9 +90,5 @@ class Predictor:
         y, _ = condition if condition is not None else self.condition(samples)
         vectors = self.sample_vectors(np.repeat(y, hypotheses, axis=0), "consistency", steps, seed)
         size = self.model.cfg.input_size
-        out = []
-        for s, v in zip(samples, vectors.reshape(len(samples), hypotheses, -1)):
-            rects = as_array(vectors_to_image(v, transform_for(s.image, size)))
-            best, _ = ranked_members(rects, 1)[0]
-            out.append(Grasp(*rects[best].tolist()))
-        return out
+        return [merge_rects(as_array(vectors_to_image(v, transform_for(s.image, size))), 1)[0].grasp
+                for s, v in zip(samples, vectors.reshape(len(samples), hypotheses, -1))]
