@@ -30,7 +30,9 @@ ARMS = {
     "no 2-D positions": ["model.positional=false"],
     "no attention-centre coordinates": ["model.coords=false"],
     "no local features": ["model.local=false"],
-    "coupled grasp draw": ["grasp_draw=coupled"],  # x_0 the grasp the noise points to (docs/model.md)
+    # x_0 the grasp the noise points to, FiLM and 8 noise draws per condition (docs/model.md)
+    "coupled draw, FiLM, 8 draws": ["grasp_draw=coupled", "model.film=true", "draws_per_condition=8"],
+    "FiLM, 8 draws": ["model.film=true", "draws_per_condition=8"],
     "regression baseline": ["objective=regression"],
 }
 

@@ -47,24 +47,32 @@ def detection_weight(schedule: NoiseSchedule, t: torch.Tensor, cap: float) -> to
     return (schedule.sigma_data / schedule.c_out(t)).pow(2).clamp(max=cap)
 
 
+def uniform_grasp(grasps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, G): one of each row's real grasps, drawn uniformly."""
+    pick = (torch.rand(len(grasps), device=grasps.device) * mask.sum(1)).long()
+    return grasps[torch.arange(len(grasps), device=grasps.device), pick]
+
+
 def coupled_grasp(z: torch.Tensor, grasps: torch.Tensor, mask: torch.Tensor, scale: float = 0.5) -> torch.Tensor:
-    """(B, G): for each row of noise ``z``, the target's grasp it points to: the grasp nearest
-    to m + scale·r·z, with m the grasps' mean and r their RMS distance from it.
+    """(B, G): for each row of noise ``z``, the target's grasp it points to: the grasp whose
+    centre is nearest to m + scale·r·z_xy, with m the centres' mean, r their RMS distance
+    from it and z_xy the noise of the centre's two entries.
 
     Why: with x_0 drawn independently of z, the minimiser of L_detection where x_t is mostly
-    noise is the mean of the target's grasps, which for a bottle (body, neck, cap) or a
-    hammer (handle, head) lies between its parts, on no grasp at all: f_θ(x_T) learns to
-    ignore x_T and the model is a regression. Coupled, E[x_0 | x_T] is the grasp of x_T's
-    cell: each x_T maps to one real grasp, and the cells of the M grasps share the noise.
-    Trained so for 70 minutes, the network did not learn that map and scored lower than with
-    the uniform draw (docs/model.md), so this is not the default.
+    noise is the mean of the target's grasps, which for a pen's barrel, a hammer's head or a
+    whole bottle lies between two grasps, on none: f_θ(x_T) learns to ignore x_T and the
+    model is a regression. Coupled, E[x_0 | x_T] is the grasp of x_T's cell: each x_T maps
+    to one real grasp, and the M grasps share the noise (docs/model.md). Only the centre's
+    noise chooses, so that the cells are regions along the object, a map the network can
+    learn; chosen in all six entries (an earlier version), they never were.
     """
     m = mask.unsqueeze(-1).float()
     count = m.sum(1).clamp(min=1.0)
-    mean = (grasps * m).sum(1) / count  # (B, G)
-    rms = (((grasps - mean.unsqueeze(1)) ** 2).sum(-1, keepdim=True) * m).sum(1) / count  # (B, 1)
-    point = mean + scale * rms.sqrt().clamp(min=1e-3) * z
-    d = (point.unsqueeze(1) - grasps).pow(2).sum(-1).masked_fill(~mask, float("inf"))
+    centres = grasps[..., :2]
+    mean = (centres * m).sum(1) / count  # (B, 2)
+    rms = (((centres - mean.unsqueeze(1)) ** 2).sum(-1, keepdim=True) * m).sum(1) / count  # (B, 1)
+    point = mean + scale * rms.sqrt().clamp(min=1e-3) * z[..., :2]
+    d = (point.unsqueeze(1) - centres).pow(2).sum(-1).masked_fill(~mask, float("inf"))
     return grasps[torch.arange(len(grasps), device=grasps.device), d.argmin(1)]
 
 
@@ -78,6 +86,7 @@ def objective_losses(
     detection_weight_cap: float = 4.0,
     grasp_draw: str = "uniform",
     coupling_scale: float = 0.5,
+    draws: int = 1,
 ) -> dict[str, torch.Tensor]:
     """All losses of one batch, unweighted; targets of absent prompts only train presence."""
     schedule: NoiseSchedule = model.schedule
@@ -90,6 +99,7 @@ def objective_losses(
         zero = y.sum() * 0.0
         return losses | {"grounding": zero, "score": zero, "consistency": zero, "detection": zero}
     y, x0 = y[keep], batch.x0[keep]
+    grasps, grasp_mask = batch.grasps[keep], batch.grasp_mask[keep]
     if model.cfg.grounding:
         target = grounding_target(batch.anchor[keep], model.encoder.centres, grounding_sigma)
         losses["grounding"] = -(target * ground_logits[keep].log_softmax(-1)).sum(-1).mean()
@@ -100,6 +110,11 @@ def objective_losses(
         losses["detection"] = (model.regression(y) - x0).pow(2).sum(-1).mean()
         return losses
 
+    if draws > 1:
+        # K noise draws per condition: the encoder's pass (nearly all of a step's cost) serves
+        # K (x_t, x_0) pairs, each with its own grasp, so that the MLPs see how x_T matters.
+        y, grasps, grasp_mask = (v.repeat_interleave(draws, 0) for v in (y, grasps, grasp_mask))
+        x0 = uniform_grasp(grasps, grasp_mask)
     b = x0.shape[0]
     # L_score: t ~ U[eps, T], x_t ~ p(x_t | x_0); with λ = 1 - α_t it is ‖ε̂ - z‖².
     t = schedule.eps + torch.rand(b, device=x0.device) * (schedule.T - schedule.eps)
@@ -113,7 +128,7 @@ def objective_losses(
     t_lo, t_hi = boundaries[i], boundaries[i + 1]
     z = torch.randn_like(x0)
     if grasp_draw == "coupled":  # x_0 follows z (see coupled_grasp); the score network keeps the uniform draw
-        x0 = coupled_grasp(z, batch.grasps[keep], batch.grasp_mask[keep], coupling_scale)
+        x0 = coupled_grasp(z, grasps, grasp_mask, coupling_scale)
     x_hi = schedule.add_noise(x0, z, t_hi[:, None])
     f_hi = model.consistency(x_hi, t_hi, y)
     with torch.no_grad():

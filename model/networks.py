@@ -49,6 +49,7 @@ class ModelConfig:
     grounding: bool = True
     coords: bool = True
     local: bool = True
+    film: bool = False  # y scales the x_t features of the score and consistency MLPs (FiLM)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -262,6 +263,11 @@ class GraspMLP(nn.Module):
         self.x_net = nn.Sequential(nn.Linear(GRASP_VECTOR_SIZE, h // 2), nn.SiLU(), nn.Linear(h // 2, h // 2))
         self.t_net = nn.Sequential(nn.Linear(64, h // 2), nn.SiLU(), nn.Linear(h // 2, h // 2))
         self.y_net = nn.Sequential(nn.Linear(condition_size, h), nn.SiLU(), nn.Linear(h, h))
+        # FiLM: x_t's features times (1 + γ(y)), so that where a grasp lies (from y) and the
+        # noise (x_t) multiply before the head; zero-initialised, so it starts as the plain MLP.
+        self.film = nn.Linear(h, h // 2) if cfg.film else None
+        if self.film is not None:
+            nn.init.zeros_(self.film.weight), nn.init.zeros_(self.film.bias)
         self.head = nn.Sequential(
             nn.Linear(2 * h, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, GRASP_VECTOR_SIZE)
         )
@@ -278,14 +284,20 @@ class GraspMLP(nn.Module):
     # consistency.onnx and score.onnx the second.
 
     def condition_features(self, y: torch.Tensor) -> torch.Tensor:
-        """(R, h): y_net(y) through the head's y columns, with the head's bias."""
-        w = self.head[0].weight
-        return F.linear(self.y_net(y), w[:, 2 * self._part:], self.head[0].bias)
+        """(R, h [+ h/2]): y_net(y) through the head's y columns, with the head's bias (and
+        with ``film``, the scales γ(y) of the x_t features)."""
+        w, yf = self.head[0].weight, self.y_net(y)
+        features = F.linear(yf, w[:, 2 * self._part:], self.head[0].bias)
+        return features if self.film is None else torch.cat([features, self.film(yf)], -1)
 
     def step(self, x_t: torch.Tensor, t: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """The MLP from x_t (B, G), t (R,) and ``condition_features`` (R, h), R = B or 1."""
         h, w = self._part, self.head[0].weight
-        first = (F.linear(self.x_net(x_t), w[:, :h]) + F.linear(self.t_net(time_embedding(t, 64, self.T)), w[:, h:2 * h])
+        x_features = self.x_net(x_t)
+        if self.film is not None:
+            features, gamma = features[:, : -h], features[:, -h:]
+            x_features = x_features * (1.0 + gamma)
+        first = (F.linear(x_features, w[:, :h]) + F.linear(self.t_net(time_embedding(t, 64, self.T)), w[:, h:2 * h])
                  + features)
         return self.head[1:](first)
 

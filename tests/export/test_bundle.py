@@ -38,6 +38,23 @@ def bundle_dir(tmp_path_factory) -> Path:
     return out
 
 
+def test_a_film_model_exports_and_passes_parity(tmp_path):
+    """With FiLM, what the networks read of the condition is wider (γ(y) too); the bundle
+    carries it through encoder.onnx to the step graphs."""
+    torch.manual_seed(0)
+    cfg = TrainConfig(model=ModelConfig(**TINY, film=True))
+    model = LLGD(cfg.model, NoiseSchedule()).eval()
+    for net in (model.consistency.F, model.score.net):  # away from the zero initialisation
+        torch.nn.init.normal_(net.film.weight, std=0.3)
+    save_weights(tmp_path / "model.pt", model, cfg, {1: [1000.0], 2: [1000.0, 100.0], 3: [1000.0, 300.0, 30.0]}, {"steps": 0, "train_minutes": 0.0, "hardware": "test"})
+    out = tmp_path / "bundle"
+    assert export_main(["--checkpoint", str(tmp_path / "model.pt"), "--out", str(out), "--parity-samples", "6"]) == 0
+    assert load_manifest(out).parity["passed"]
+    enc = Bundle(out).encode([np.zeros((64, 64, 3), np.uint8)], ["pick up the ball"])
+    hidden = TINY["hidden"]
+    assert enc.consistency.shape == (1, hidden + hidden // 2 + 2) and enc.score.shape == (1, hidden + hidden // 2)
+
+
 def test_bundle_holds_the_contract(bundle_dir):
     names = {p.name for p in bundle_dir.iterdir()}
     assert names == {"text.onnx", "encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json", "manifest.json"}

@@ -63,10 +63,10 @@ def test_shapes(encoder, text):
     assert model.score(x, t, y).shape == (2, GRASP_VECTOR_SIZE)
 
 
-@pytest.mark.parametrize("coords", [True, False])
-def test_boundary_condition_holds_exactly(coords):
+@pytest.mark.parametrize("coords, film", [(True, False), (False, False), (True, True)])
+def test_boundary_condition_holds_exactly(coords, film):
     """f_θ(x, ε, y) == x to the last bit, whatever x and y (c_skip(ε) = 1, c_out(ε) = 0)."""
-    model = tiny(coords=coords)
+    model = tiny(coords=coords, film=film)
     y = torch.randn(5, model.encoder.condition_size) * 3
     x = torch.randn(5, GRASP_VECTOR_SIZE) * 2
     eps = torch.full((5,), model.schedule.eps)
@@ -109,11 +109,14 @@ def test_regression_baseline_shares_the_encoder():
         LLGD(ModelConfig(**TINY), NoiseSchedule(), objective="diffusion")
 
 
-@pytest.mark.parametrize("coords", [True, False])
-def test_one_shared_time_and_condition_row_is_the_same_as_it_repeated(coords):
+@pytest.mark.parametrize("coords, film", [(True, False), (False, False), (True, True)])
+def test_one_shared_time_and_condition_row_is_the_same_as_it_repeated(coords, film):
     """x_t (B, G) with t (1,) and y (1, D) broadcast: what the service's K hypotheses of one
     request run; the first head layer's three column blocks equal it on the concatenation."""
-    model = tiny(coords=coords).eval()
+    model = tiny(coords=coords, film=film).eval()
+    if film:  # away from its zero initialisation, so that γ(y) is not 0
+        for net in (model.consistency.F, model.score.net):
+            torch.nn.init.normal_(net.film.weight, std=0.3), torch.nn.init.normal_(net.film.bias, std=0.3)
     y = torch.randn(1, model.encoder.condition_size)
     x = torch.randn(7, GRASP_VECTOR_SIZE)
     t = torch.tensor([420.0])
@@ -121,8 +124,21 @@ def test_one_shared_time_and_condition_row_is_the_same_as_it_repeated(coords):
         for net in (model.consistency, model.score):
             assert torch.allclose(net(x, t, y), net(x, t.expand(7), y.expand(7, -1)), atol=1e-6)
         mlp = model.consistency.F
-        feats = torch.cat([mlp.x_net(x), mlp.t_net(time_embedding(t.expand(7), 64, mlp.T)), mlp.y_net(y.expand(7, -1))], -1)
+        x_features = mlp.x_net(x) * (1 + mlp.film(mlp.y_net(y))) if film else mlp.x_net(x)
+        feats = torch.cat([x_features, mlp.t_net(time_embedding(t.expand(7), 64, mlp.T)), mlp.y_net(y.expand(7, -1))], -1)
         assert torch.allclose(mlp(x, t, y), mlp.head(feats), atol=1e-6)
+
+
+def test_film_starts_as_the_plain_mlp_and_then_makes_y_scale_x_t():
+    plain, film = tiny(), tiny(film=True)
+    missing = film.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert sorted(missing) == sorted(f"{n}.film.{p}" for n in ("score.net", "consistency.F") for p in ("weight", "bias"))
+    y = torch.randn(3, plain.encoder.condition_size)
+    x, t = torch.randn(3, GRASP_VECTOR_SIZE), torch.tensor([900.0, 300.0, 20.0])
+    with torch.no_grad():
+        assert torch.equal(film.consistency(x, t, y), plain.consistency(x, t, y))  # γ = 0 at initialisation
+        torch.nn.init.normal_(film.consistency.F.film.weight, std=0.3)
+        assert not torch.allclose(film.consistency(x, t, y), plain.consistency(x, t, y))
 
 
 def test_score_network_scales_like_a_score():

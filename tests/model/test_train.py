@@ -164,11 +164,14 @@ def test_regression_baseline_trains(tmp_path):
     assert model.objective == "regression" and time_points == {1: [1000.0]}
 
 
-def test_coupled_grasp_draw_trains(tmp_path):
-    run = train(tiny_config(tmp_path, "grasp_draw=coupled", "max_steps=10")).parent
+def test_coupled_grasp_draw_with_film_and_several_draws_per_condition_trains(tmp_path):
+    draw = "coupled"
+    run = train(tiny_config(tmp_path, f"grasp_draw={draw}", "draws_per_condition=3", "model.film=true", "max_steps=10")).parent
     rows = [r for r in _log(run) if r["kind"] == "train"]
     assert len(rows) == 2 and all(np.isfinite(r["detection"]) and np.isfinite(r["consistency"]) for r in rows)
-    assert json.loads((run / "config.json").read_text())["grasp_draw"] == "coupled"
+    config = json.loads((run / "config.json").read_text())
+    assert (config["grasp_draw"], config["draws_per_condition"], config["model"]["film"]) == (draw, 3, True)
+    assert load_weights(run / WEIGHTS)[0].cfg.film
 
 
 def test_ddp_with_two_cpu_processes(tmp_path):
@@ -215,6 +218,31 @@ def test_coupled_grasp_gives_each_grasp_a_share_of_the_noise():
     one = coupled_grasp(z[:3], torch.tensor([[[0.2, 0.3], [0.0, 0.0], [0.0, 0.0]]]).repeat(3, 1, 1),
                         torch.tensor([[True, False, False]]).repeat(3, 1))
     assert torch.equal(one, torch.tensor([[0.2, 0.3]]).repeat(3, 1))  # a single grasp whatever the noise
+
+
+def test_coupled_grasp_is_chosen_by_the_noise_of_the_centre_alone():
+    from model.losses import coupled_grasp
+
+    # four grasps along a pen's barrel (y = 0), differing also in angle and size
+    grasps = torch.tensor([[[x, 0.0, x, -x, 1.0, x] for x in (-0.6, -0.2, 0.2, 0.6)]]).repeat(2000, 1, 1)
+    mask = torch.ones(2000, 4, dtype=torch.bool)
+    z = torch.randn(2000, 6, generator=torch.Generator().manual_seed(1))
+    chosen = coupled_grasp(z, grasps, mask, 0.5)
+    z_other = z.clone()
+    z_other[:, 2:] = torch.randn(2000, 4, generator=torch.Generator().manual_seed(2))
+    assert torch.equal(chosen, coupled_grasp(z_other, grasps, mask, 0.5))  # only z's first two count
+    assert torch.equal(chosen[:, 0] > 0, z[:, 0] > 0)  # the centre's noise, projected on the barrel, picks
+    assert set(chosen[:, 0].tolist()) == set(grasps[0, :, 0].tolist())  # each grasp gets some of the noise
+
+
+def test_uniform_grasp_never_draws_padding():
+    from model.losses import uniform_grasp
+
+    grasps = torch.tensor([[[1.0], [2.0], [0.0]], [[5.0], [0.0], [0.0]]]).repeat(1000, 1, 1)
+    mask = torch.tensor([[True, True, False], [True, False, False]]).repeat(1000, 1)
+    drawn = uniform_grasp(grasps, mask)[:, 0]
+    assert set(drawn[0::2].tolist()) == {1.0, 2.0} and set(drawn[1::2].tolist()) == {5.0}
+    assert 0.45 < (drawn[0::2] == 1.0).float().mean() < 0.55
 
 
 def test_grasp_draw_is_checked(tmp_path):
