@@ -111,7 +111,7 @@ def objective_losses(
         return losses
 
     if draws > 1:
-        # K noise draws per condition: the encoder's pass (nearly all of a step's cost) serves
+        # K noise draws per condition: the encoder's pass (most of a step's cost) serves
         # K (x_t, x_0) pairs, each with its own grasp, so that the MLPs see how x_T matters.
         y, grasps, grasp_mask = (v.repeat_interleave(draws, 0) for v in (y, grasps, grasp_mask))
         x0 = uniform_grasp(grasps, grasp_mask)
