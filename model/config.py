@@ -44,7 +44,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema_decay: float = 0.999  # the weights that are evaluated and exported
     target_ema_decay: float = 0.95  # θ⁻, the consistency target (Song et al.'s μ for distillation)
-    bf16: bool = True  # bfloat16 autocast for the condition encoder (AMX on these CPUs)
+    bf16: bool = True  # bfloat16 autocast for the condition encoder, where the CPU has AMX or AVX512-BF16 (else float32)
     # budget: training stops at whichever comes first; the LR follows the cosine of progress
     max_minutes: float = 70.0
     max_steps: int = 0  # 0: no step limit

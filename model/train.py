@@ -46,6 +46,14 @@ CHECKPOINT = "checkpoint.pt"
 WEIGHTS = "model.pt"
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AMX or AVX512-BF16). Elsewhere oneDNN
+    emulates it, and autocast is about 9x slower than float32: 21 s against 2.2–2.5 s a
+    training step of the default configuration on a 2-core AMD EPYC with AVX2 only, where
+    an Intel Xeon with AMX takes 0.4 s in bfloat16 (docs/model.md)."""
+    return any(getattr(torch.cpu, probe, lambda: False)() for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+
+
 def schedule_of(cfg: TrainConfig) -> NoiseSchedule:
     return NoiseSchedule(T=cfg.T, eps=cfg.eps, beta_min=cfg.beta_min, beta_max=cfg.beta_max, sigma_data=cfg.sigma_data)
 
@@ -57,10 +65,11 @@ class Objective(nn.Module):
         super().__init__()
         self.model = model
         self.cfg = cfg
+        self.bf16 = cfg.bf16 and cpu_has_native_bf16()  # on the CPU only; a GPU trains in float32
         self.register_buffer("boundaries", torch.tensor(model.schedule.boundaries(cfg.N), dtype=torch.float32), persistent=False)
 
     def forward(self, batch: Batch, target: LLGD | None) -> dict[str, torch.Tensor]:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16 and batch.image.device.type == "cpu"):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16 and batch.image.device.type == "cpu"):
             return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma,
                                    self.cfg.detection_weighting, self.cfg.detection_weight_cap,
                                    self.cfg.grasp_draw, self.cfg.coupling_scale, self.cfg.draws_per_condition)
@@ -279,7 +288,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         net = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n_params = sum(p.numel() for p in model.parameters())
-    log(f"model: {n_params / 1e6:.2f} M trained parameters, objective {cfg.objective}, {world} process(es)")
+    precision = "bfloat16 autocast" if objective.bf16 and device.type == "cpu" else "float32"
+    if cfg.bf16 and not objective.bf16:
+        precision += " (bf16 asked for, but this CPU has neither AMX nor AVX512-BF16)"
+    log(f"model: {n_params / 1e6:.2f} M trained parameters, objective {cfg.objective}, {world} process(es), {precision}")
 
     step, elapsed_before = 0, 0.0
     ckpt_path = run / CHECKPOINT
@@ -333,7 +345,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
             log_file.write(json.dumps({"kind": "val", "step": step, "minutes": minutes} | result) + "\n")
             log_file.flush()
             log(", ".join(f"{k} {v:.3f}" for k, v in result.items()))
-        hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}"
+        hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}, {precision.split(' (')[0]}"
         save_weights(path, ema, cfg, time_points, {"steps": step, "train_minutes": minutes, "hardware": hardware})
 
     snapshots = sorted(m for m in cfg.snapshot_minutes if m * 60 >= elapsed_before)

@@ -322,11 +322,13 @@ def test_the_api_commands(service, scene_dir):
     for key in ("found", "image", "prompt", "truncated", "steps", "sampler", "seed", "model"):
         assert answer[key] == shown[key], key
     assert len(answer["grasps"]) == 3  # the README shows one of them
-    # The README's numbers are the default model's real answer: same seed, same grasps.
+    # The README's numbers are the default model's real answer: same seed, same grasps, up
+    # to how the int8 kernels round on this CPU (0.4 px and 0.2° apart between a Xeon with
+    # VNNI, where the README's were measured, and an AVX2-only EPYC).
     assert answer["presence"] == pytest.approx(shown["presence"], abs=0.01)
     best, printed = answer["grasps"][0], shown["grasps"][0]
-    for key in ("x", "y", "width", "height", "angle", "score"):
-        assert best[key] == pytest.approx(printed[key], abs=0.1), (key, best[key], printed[key])
+    for key, tolerance in (("x", 1.0), ("y", 1.0), ("width", 1.0), ("height", 1.0), ("angle", 1.0), ("score", 0.01)):
+        assert best[key] == pytest.approx(printed[key], abs=tolerance), (key, best[key], printed[key])
 
 
 @pytest.mark.slow
@@ -340,7 +342,8 @@ def test_the_real_photo_measurement(service):
     if answer["found"]:
         x, y = (float(v) for v in re.search(r"\((\d+), (\d+)\)", row[4]).groups())
         best = answer["grasps"][0]
-        assert (best["x"], best["y"]) == (pytest.approx(x, abs=1), pytest.approx(y, abs=1)), (row, best)
+        # 10 px apart between CPUs (the README's note): far from the hat, ~400 px above, either way
+        assert (best["x"], best["y"]) == (pytest.approx(x, abs=15), pytest.approx(y, abs=15)), (row, best)
 
 
 @pytest.mark.slow

@@ -20,7 +20,9 @@ from model.predict import Predictor
 from model.text import TextFeatures
 from model import trainset
 from model.data.synthetic.prompts import named_part
-from model.train import WEIGHTS, draw_probabilities, ema_update, load_weights, train, tune_time_points
+from model.networks import LLGD
+from model.train import (WEIGHTS, Objective, cpu_has_native_bf16, draw_probabilities, ema_update, load_weights, schedule_of,
+                         train, tune_time_points)
 
 TINY = [
     "model.input_size=64", "model.width=8", "model.dim=32", "model.heads=2", "model.fusion_layers=1",
@@ -57,6 +59,7 @@ def test_losses_fall(trained):
 def test_weights_round_trip_and_deterministic_sampling(trained):
     model, time_points, record = load_weights(trained / WEIGHTS)
     assert record["steps"] == 60 and record["objective"] == "consistency"
+    assert record["hardware"].endswith(", cpu, float32")  # TINY sets bf16=false
     for steps, points in time_points.items():
         assert len(points) == steps and check_time_points(points, model.schedule)
     samples = [s for s in SyntheticDataset("test_seen", 12) if s.present]
@@ -97,6 +100,20 @@ def test_rare_parts_are_drawn_more_often(trained):
     rare, common = min(freq, key=freq.get), max(freq, key=freq.get)
     assert share[rare] > freq[rare] and share[common] < freq[common]
     assert np.isclose(share[rare] / share[common], (freq[rare] / freq[common]) ** 0.5)
+
+
+def test_bf16_autocast_only_where_the_cpu_computes_bfloat16_natively(tmp_path):
+    # torch's own probe against the kernel's flags: emulated bfloat16 is ~9x slower than float32
+    flags = next((line.split(":", 1)[1].split() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("flags")), None) if Path("/proc/cpuinfo").exists() else None
+    if flags is None:
+        pytest.skip("no /proc/cpuinfo flags to check against")
+    native = bool({"amx_tile", "amx_bf16", "avx512_bf16"} & set(flags))
+    assert cpu_has_native_bf16() == native
+    cfg = tiny_config(tmp_path, "bf16=true")
+    assert Objective(LLGD(cfg.model, schedule_of(cfg)), cfg).bf16 == native
+    cfg = tiny_config(tmp_path, "bf16=false")
+    assert not Objective(LLGD(cfg.model, schedule_of(cfg)), cfg).bf16
 
 
 def test_ema_update():
