@@ -26,7 +26,6 @@ class Batch:
     text: torch.Tensor  # (B, L, 384) MiniLM token features
     text_mask: torch.Tensor  # (B, L) 0/1
     present: torch.Tensor  # (B,) bool: the prompt's target is in the image
-    x0: torch.Tensor  # (B, G) one ground-truth grasp vector per sample (drawn per step)
     grasps: torch.Tensor  # (B, M, G) all of the target's grasp vectors, zero-padded
     grasp_mask: torch.Tensor  # (B, M) bool: which rows of ``grasps`` are real
     anchor: torch.Tensor  # (B, 2) the target's grasp centres' mean, in [-1, 1]
@@ -98,8 +97,7 @@ def objective_losses(
     if not keep.any():
         zero = y.sum() * 0.0
         return losses | {"grounding": zero, "score": zero, "consistency": zero, "detection": zero}
-    y, x0 = y[keep], batch.x0[keep]
-    grasps, grasp_mask = batch.grasps[keep], batch.grasp_mask[keep]
+    y, grasps, grasp_mask = y[keep], batch.grasps[keep], batch.grasp_mask[keep]
     if model.cfg.grounding:
         target = grounding_target(batch.anchor[keep], model.encoder.centres, grounding_sigma)
         losses["grounding"] = -(target * ground_logits[keep].log_softmax(-1)).sum(-1).mean()
@@ -107,14 +105,14 @@ def objective_losses(
         losses["grounding"] = ground_logits.sum() * 0.0
 
     if model.objective == "regression":
-        losses["detection"] = (model.regression(y) - x0).pow(2).sum(-1).mean()
+        losses["detection"] = (model.regression(y) - uniform_grasp(grasps, grasp_mask)).pow(2).sum(-1).mean()
         return losses
 
     if draws > 1:
         # K noise draws per condition: the encoder's pass (most of a step's cost) serves
         # K (x_t, x_0) pairs, each with its own grasp, so that the MLPs see how x_T matters.
         y, grasps, grasp_mask = (v.repeat_interleave(draws, 0) for v in (y, grasps, grasp_mask))
-        x0 = uniform_grasp(grasps, grasp_mask)
+    x0 = uniform_grasp(grasps, grasp_mask)  # one ground-truth grasp per draw, where a target has several
     b = x0.shape[0]
     # L_score: t ~ U[eps, T], x_t ~ p(x_t | x_0); with λ = 1 - α_t it is ‖ε̂ - z‖².
     t = schedule.eps + torch.rand(b, device=x0.device) * (schedule.T - schedule.eps)

@@ -82,20 +82,18 @@ def total_loss(losses: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tenso
     return main + cfg.grounding_weight * losses["grounding"] + cfg.presence_weight * losses["presence"]
 
 
-def make_batch(data: trainset.PackedSet, idx: np.ndarray, rng: np.random.Generator) -> Batch:
-    """A training batch; one ground-truth grasp is drawn per sample (targets have several)."""
+def make_batch(data: trainset.PackedSet, idx: np.ndarray) -> Batch:
+    """A training batch with all of each target's grasps (the losses draw among them)."""
     images = torch.from_numpy(normalise(np.asarray(data.images[np.sort(idx)])))
     order = np.argsort(np.argsort(idx))  # memmap reads go in index order; restore the draw order
     images = images[torch.from_numpy(order)].contiguous(memory_format=torch.channels_last)
     idx = np.asarray(idx)
     text, mask = pad_features([data.text[data.prompt_ids[i]] for i in idx])
     counts = data.counts[idx]
-    pick = (rng.random(len(idx)) * np.maximum(counts, 1)).astype(np.int64)
     grasps = data.grasps[idx]  # (B, MAX_GRASPS, G), zero past each sample's count
-    x0 = grasps[np.arange(len(idx)), pick]
     return Batch(
         image=images, text=text, text_mask=mask,
-        present=torch.from_numpy(data.present[idx] & (counts > 0)), x0=torch.from_numpy(x0),
+        present=torch.from_numpy(data.present[idx] & (counts > 0)),
         grasps=torch.from_numpy(grasps), grasp_mask=torch.from_numpy(np.arange(grasps.shape[1]) < counts[:, None]),
         anchor=torch.from_numpy(data.anchors[idx]),
     )
@@ -354,7 +352,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         progress = max((time.perf_counter() - start) / budget, step / cfg.max_steps if cfg.max_steps else 0.0)
         for group in optimizer.param_groups:
             group["lr"] = lr_at(cfg, step, progress)
-        batch = make_batch(data, rng.choice(len(data), cfg.batch_size, p=draw_p), rng).to(device)
+        batch = make_batch(data, rng.choice(len(data), cfg.batch_size, p=draw_p)).to(device)
         losses = net(batch, target)
         loss = total_loss(losses, cfg)
         if not torch.isfinite(loss):
