@@ -287,9 +287,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n_params = sum(p.numel() for p in model.parameters())
     precision = "bfloat16 autocast" if objective.bf16 and device.type == "cpu" else "float32"
-    if cfg.bf16 and not objective.bf16:
-        precision += " (bf16 asked for, but this CPU has neither AMX nor AVX512-BF16)"
     log(f"model: {n_params / 1e6:.2f} M trained parameters, objective {cfg.objective}, {world} process(es), {precision}")
+    if cfg.bf16 and device.type == "cpu" and not objective.bf16:
+        log("bf16: this CPU has neither AMX nor AVX512-BF16, and emulated bfloat16 is ~9x slower: training in float32")
 
     step, elapsed_before = 0, 0.0
     ckpt_path = run / CHECKPOINT
@@ -343,7 +343,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
             log_file.write(json.dumps({"kind": "val", "step": step, "minutes": minutes} | result) + "\n")
             log_file.flush()
             log(", ".join(f"{k} {v:.3f}" for k, v in result.items()))
-        hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}, {precision.split(' (')[0]}"
+        hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}, {precision}"
         save_weights(path, ema, cfg, time_points, {"steps": step, "train_minutes": minutes, "hardware": hardware})
 
     snapshots = sorted(m for m in cfg.snapshot_minutes if m * 60 >= elapsed_before)
