@@ -20,6 +20,7 @@ from model.predict import Predictor
 from model.text import TextFeatures
 from model import trainset
 from model.data.synthetic.prompts import named_part
+from bench.common import cpu_flags
 from model.networks import LLGD
 from model.train import (WEIGHTS, Objective, cpu_has_native_bf16, draw_probabilities, ema_update, load_weights, schedule_of,
                          train, tune_time_points)
@@ -104,11 +105,9 @@ def test_rare_parts_are_drawn_more_often(trained):
 
 def test_bf16_autocast_only_where_the_cpu_computes_bfloat16_natively(tmp_path):
     # torch's own probe against the kernel's flags: emulated bfloat16 is ~9x slower than float32
-    flags = next((line.split(":", 1)[1].split() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("flags")), None) if Path("/proc/cpuinfo").exists() else None
-    if flags is None:
-        pytest.skip("no /proc/cpuinfo flags to check against")
-    native = bool({"amx_tile", "amx_bf16", "avx512_bf16"} & set(flags))
+    if not Path("/proc/cpuinfo").exists():
+        pytest.skip("no /proc/cpuinfo (not Linux): no CPU flags to check torch's probe against")
+    native = bool({"amx_bf16", "avx512_bf16"} & set(cpu_flags()))
     assert cpu_has_native_bf16() == native
     cfg = tiny_config(tmp_path, "bf16=true")
     assert Objective(LLGD(cfg.model, schedule_of(cfg)), cfg).bf16 == native
