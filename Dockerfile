@@ -33,7 +33,8 @@ COPY model/ model/
 COPY export/ export/
 COPY models/default/ models/default/
 # The export checks ONNX Runtime against torch on held-out samples and fails the build if
-# they disagree; the served bundle is its int8 quantization, as `make bundle`'s (docs/export.md).
+# they disagree. As `make bundle`, it serves the int8 quantization where it holds on the
+# CPU that builds the image (VNNI), else float32 (docs/export.md): build where you deploy.
 RUN python -m export --checkpoint models/default/model.pt --evaluation models/default/evaluation.json --out /out/bundle --quantize int8
 
 # ---- stage 2: the runtime, no torch, no compilers, no training code ----

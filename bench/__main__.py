@@ -26,7 +26,7 @@ PLOTS = ROOT / "docs" / "benchmarks"
 
 
 def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
-    """Export ``bundle`` (int8, served) and its float32 source again unless both are of
+    """Export ``bundle`` (the served one, int8 where it holds) and its float32 source again unless both are of
     ``checkpoint`` and of this software's format; returns what was done."""
     from core.manifest import FORMAT_VERSION, sha256_of
 
@@ -51,6 +51,11 @@ def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
 def float32_of(bundle: Path) -> Path:
     """The float32 bundle that ``make bundle``'s int8 one was quantized from."""
     return bundle.with_name(bundle.name + "-float32")
+
+
+def int8_of(bundle: Path) -> Path:
+    """``make bundle``'s int8 bundle: the served one, or beside it where int8 did not hold."""
+    return bundle if precision(bundle) == "int8" else bundle.with_name(bundle.name + "-int8")
 
 
 def served(r: dict) -> str:
@@ -322,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             args.bundle, requests=30 if q else 120, label=precision(args.bundle),
             also={"float32": float32} if (float32 / "manifest.json").is_file() else None, also_steps=(3, 10))),
         ("denoise", lambda: denoise.run(args.bundle, repeats=10 if q else 40)),
-        ("engines", lambda: engines.run(float32, args.bundle, args.checkpoint, repeats=15 if q else 60, samples=40 if q else 1800)),
+        ("engines", lambda: engines.run(float32, int8_of(args.bundle), args.checkpoint, repeats=15 if q else 60, samples=40 if q else 1800)),
         ("tuning", lambda: tuning.run(args.bundle, repeats=15 if q else 40, seconds=2.0 if q else 4.0)),
         ("concurrency", lambda: concurrency.run(args.bundle, requests=100 if q else 400, seconds=3.0 if q else 6.0)),
         ("floor", lambda: floor.run(float32, args.checkpoint, repeats=20 if q else 60)),

@@ -6,8 +6,11 @@ The parity report (ONNX Runtime against torch, on random inputs and on real samp
 the success decisions of 200 evaluation samples at 1 and 3 steps with the same noise) is
 printed and stored in the manifest; the export fails if any check fails.
 
-With ``--quantize int8`` the bundle at ``--out`` is the int8 one, and the float32 bundle it
-was quantized from (and is compared with) is written next to it, as ``<out>-float32``.
+With ``--quantize int8`` the float32 bundle is written as ``<out>-float32``, quantized to int8
+and the two measured against each other on this machine (success and the encoder's latency,
+``export.parity.quantize_bundle``). ``--out`` gets the bundle to serve: the int8 one when it
+holds (loses at most a point of success and is faster), else a copy of the float32 one, with
+the int8 one kept as ``<out>-int8``.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 
 from core.manifest import load_manifest, sha256_of, write_manifest
 
-from .bundle import build_manifest, export_graphs, fresh_folder, write_tokenizer
+from .bundle import build_manifest, export_graphs, fresh_folder, place_served, write_tokenizer
 from .parity import TOLERANCE, check_parity, quantize_bundle
 
 
@@ -31,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--evaluation", type=Path, help="evaluation JSON to record in the manifest")
     parser.add_argument("--parity-samples", type=int, default=200, help="test samples of the float32 parity check")
     parser.add_argument("--int8-samples", type=int, default=1800, help="test samples int8 is measured on against float32")
-    parser.add_argument("--quantize", choices=["int8"], help="write the int8 bundle at --out, its float32 source at <out>-float32")
+    parser.add_argument("--quantize", choices=["int8"], help="also quantize to int8 and serve it at --out if it holds here (else float32); float32 at <out>-float32")
     parser.add_argument("--version", default="0.1.0", help="the model's version in the manifest")
     args = parser.parse_args(argv)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
@@ -75,15 +78,19 @@ def _export(args, parser, log) -> int:
         log(f"PARITY FAILED (tolerance {TOLERANCE}): {json.dumps(parity)}")
         return 1
 
+    served = {"bundle": str(args.out), "precision": "float32"}
     if args.quantize:
+        int8 = args.out.with_name(args.out.name + "-int8")
         log(f"quantizing to int8 and measuring it against float32 on {args.int8_samples} test samples")
-        report = quantize_bundle(model, out, args.out, args.int8_samples, log)
+        report = quantize_bundle(model, out, int8, args.int8_samples, log)
         log(json.dumps(report, indent=2))
-        if not report["holds"]:
-            log(f"WARNING: int8 loses {100 * report['mean_success_drop']:.1f} points of success on {report['samples']} samples "
-                f"or is not faster (speed-up {report['speedup']:.2f}x); the float32 bundle is {out}")
+        served["precision"] = place_served(out, int8, args.out, report["holds"])
+        verdict = "holds" if report["holds"] else "does not hold on this machine (docs/export.md)"
+        log(f"int8 {verdict}: success {100 * report['mean_success_drop']:.1f} points lower on {report['samples']} samples, "
+            f"encoder {report['speedup']:.2f}x as fast; serving {served['precision']} at {args.out}"
+            + ("" if report["holds"] else f", the int8 bundle is kept at {int8}"))
         sizes = {p.name: p.stat().st_size for p in sorted(args.out.iterdir())}
-    print(json.dumps({"bundle": str(args.out), "float32": str(out), "parity": parity, "sizes": sizes}, indent=2))
+    print(json.dumps(served | {"float32": str(out), "parity": parity, "sizes": sizes}, indent=2))
     return 0
 
 

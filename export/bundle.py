@@ -138,3 +138,18 @@ def fresh_folder(out: Path) -> Path:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     return out
+
+
+def place_served(float32: Path, int8: Path, out: Path, int8_holds: bool) -> str:
+    """Put the bundle to serve at ``out`` and say which it is: the int8 one when its report
+    holds on this machine (moved there), else a copy of the float32 one, with the int8 one
+    left at ``int8`` beside it, its report in its manifest. Whether int8 pays depends on the
+    CPU's int8 kernels (VNNI or not: docs/export.md), so the export's measurement decides."""
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    if int8_holds:
+        shutil.move(int8, out)
+        return "int8"
+    shutil.copytree(float32, out)
+    return "float32"

@@ -314,13 +314,17 @@ def readme_json() -> dict:
 
 
 @pytest.mark.slow
-def test_the_api_commands(service, scene_dir):
+def test_the_api_commands(bundle, service, scene_dir):
     answer = json.loads(run_shell(on_port(CURL, service), scene_dir).stdout)
     shown = readme_json()
     assert set(answer) == set(shown) and set(answer["grasps"][0]) == set(shown["grasps"][0])
     assert set(answer["timing_ms"]) == set(shown["timing_ms"])
-    for key in ("found", "image", "prompt", "truncated", "steps", "sampler", "seed", "model"):
+    for key in ("found", "image", "prompt", "truncated", "steps", "sampler", "seed"):
         assert answer[key] == shown[key], key
+    model = dict(shown["model"])
+    if "int8" not in json.loads((bundle / "manifest.json").read_text())["parity"]:
+        model["version"] = model["version"].removesuffix("-int8")  # int8 did not hold here: float32 is served
+    assert answer["model"] == model
     assert len(answer["grasps"]) == 3  # the README shows one of them
     # The README's numbers are the default model's real answer: same seed, same grasps, up
     # to how the int8 kernels round on this CPU (0.4 px and 0.2° apart between a Xeon with

@@ -4,6 +4,7 @@ newer formats, takes dynamic batch sizes, and runs where torch cannot be importe
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -201,17 +202,44 @@ def test_int8_graphs_are_quantized_and_stay_close(bundle_dir, tmp_path):
     assert not np.array_equal(a, b) and cosine > 0.95, cosine  # changed by rounding, not broken
 
 
-def test_quantize_int8_writes_the_int8_bundle_at_out_and_its_float32_source_beside(bundle_dir, tmp_path):
-    """`make bundle`'s form: --out gets the int8 bundle (what is served), <out>-float32 the
-    float32 one it was quantized from and measured against."""
+def test_quantize_int8_serves_int8_where_it_holds_and_float32_where_not(bundle_dir, tmp_path):
+    """`make bundle`'s form: <out>-float32 gets the float32 bundle, the int8 one is measured
+    against it, and --out gets int8 when the report holds, else a copy of float32 with the
+    int8 one kept at <out>-int8 (this tiny model's report may go either way here)."""
     out = tmp_path / "served"
     checkpoint = bundle_dir.parent / "model.pt"
     assert export_main(["--checkpoint", str(checkpoint), "--out", str(out), "--quantize", "int8", "--parity-samples", "8",
                         "--int8-samples", "8"]) == 0
-    f32, i8 = load_manifest(tmp_path / "served-float32"), load_manifest(out)
-    assert i8.version == f32.version + "-int8" and f32.parity["passed"]
+    f32 = load_manifest(tmp_path / "served-float32")
+    assert f32.parity["passed"]
+    served = load_manifest(out)
+    int8_dir = tmp_path / "served-int8"
+    holds = "int8" in served.parity
+    i8 = served if holds else load_manifest(int8_dir)
     report = i8.parity["int8"]
+    assert report["holds"] == holds and int8_dir.exists() != holds
+    assert i8.version == f32.version + "-int8"
     assert set(report) >= {"float32", "int8", "max_success_drop", "mean_success_drop", "speedup", "holds"}
     assert set(report["int8"]) == {"encoder_ms_batch1", "success_1", "success_3", "success_10"} and report["samples"] == 8
-    assert (out / "text.onnx").stat().st_size < (tmp_path / "served-float32" / "text.onnx").stat().st_size
+    if not holds:
+        assert served == f32  # the float32 bundle, files and all
     assert Bundle(out).encode([np.full((60, 90, 3), 120, np.uint8)], ["grasp the mug"]).condition.shape == (1, i8.condition_size)
+
+
+@pytest.mark.parametrize("holds", [True, False])
+def test_place_served_puts_the_chosen_bundle_at_out(bundle_dir, tmp_path, holds):
+    """Both outcomes of the int8 report, on a real float32 bundle and its int8 quantization."""
+    from export.bundle import place_served
+    from export.parity import quantize_graphs
+
+    int8 = tmp_path / "int8"
+    shutil.copytree(bundle_dir, int8)
+    quantize_graphs(bundle_dir, int8)
+    out = tmp_path / "served"
+    out.mkdir()
+    (out / "stale.onnx").write_bytes(b"from an earlier export")
+    assert place_served(bundle_dir, int8, out, holds) == ("int8" if holds else "float32")
+    assert not (out / "stale.onnx").exists() and int8.exists() != holds
+    served, float32 = ((folder / "text.onnx").read_bytes() for folder in (out, bundle_dir))
+    assert (served != float32) if holds else (served == float32)
+    assert (bundle_dir / "manifest.json").is_file()  # the float32 bundle stays where it was
