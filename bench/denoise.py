@@ -17,8 +17,9 @@ from .common import median, scene, table
 
 
 def pairwise_merge(grasps, num_grasps):
-    """The merge as it was before it ran on arrays: the same rule, one scalar test per pair."""
-    from core.grasp import is_success
+    """The merge rule written out with one scalar test per pair (what merge ran before it ran
+    on arrays): the reference the vectorised merge is tested against."""
+    from core.grasp import iou, is_success
 
     clusters: list[list[int]] = []
     for i, g in enumerate(grasps):
@@ -31,7 +32,9 @@ def pairwise_merge(grasps, num_grasps):
     clusters.sort(key=len, reverse=True)
     out = []
     for c in clusters[:num_grasps]:
-        votes = [sum(1 for j in c if j != i and is_success(grasps[j], [grasps[i]])) for i in c]
+        # each pair's IoU in one order (later, earlier), as merge computes it, so ties stay ties
+        pair = lambda i, j: (grasps[max(i, j)], grasps[min(i, j)])  # noqa: E731
+        votes = [sum(iou(*pair(i, j)) for j in c if j != i and is_success(pair(i, j)[0], [pair(i, j)[1]])) for i in c]
         out.append((grasps[c[votes.index(max(votes))]], len(c) / len(grasps), len(c)))
     return out
 

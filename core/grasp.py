@@ -308,23 +308,32 @@ def angle_difference_array(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.minimum(d, 180.0 - d)
 
 
-def success_pairs(
+def success_iou_pairs(
     preds: np.ndarray,
     ground_truths: np.ndarray,
     iou_threshold: float = IOU_THRESHOLD,
     angle_threshold: float = ANGLE_THRESHOLD_DEG,
 ) -> np.ndarray:
-    """(N,) bool: entry i is ``is_success(preds[i], [ground_truths[i]])`` for paired (N, 5)
-    rectangle arrays (``as_array``). The IoU is computed only for the pairs that pass the
-    angle test and whose circumscribed circles meet (the others cannot succeed)."""
+    """(N,) float: the IoU of ``preds[i]`` and ``ground_truths[i]`` where the pair is a success
+    (``is_success(preds[i], [ground_truths[i]])``), else 0, for paired (N, 5) rectangle arrays
+    (``as_array``). The IoU is computed only for the pairs that pass the angle test and whose
+    circumscribed circles meet (the others cannot succeed)."""
     preds = np.asarray(preds, np.float64).reshape(-1, 5)
     ground_truths = np.asarray(ground_truths, np.float64).reshape(-1, 5)
-    out = angle_difference_array(preds[:, 4], ground_truths[:, 4]) < angle_threshold
+    maybe = angle_difference_array(preds[:, 4], ground_truths[:, 4]) < angle_threshold
     reach = 0.5 * (np.hypot(preds[:, 2], preds[:, 3]) + np.hypot(ground_truths[:, 2], ground_truths[:, 3]))
-    out &= np.hypot(preds[:, 0] - ground_truths[:, 0], preds[:, 1] - ground_truths[:, 1]) < reach
-    (close,) = np.nonzero(out)
-    out[close] = iou_pairs(preds[close], ground_truths[close]) > iou_threshold
+    maybe &= np.hypot(preds[:, 0] - ground_truths[:, 0], preds[:, 1] - ground_truths[:, 1]) < reach
+    (close,) = np.nonzero(maybe)
+    out = np.zeros(len(preds))
+    overlap = iou_pairs(preds[close], ground_truths[close])
+    out[close] = np.where(overlap > iou_threshold, overlap, 0.0)
     return out
+
+
+def success_pairs(preds: np.ndarray, ground_truths: np.ndarray, **thresholds: float) -> np.ndarray:
+    """(N,) bool: entry i is ``is_success(preds[i], [ground_truths[i]])`` (``success_iou_pairs``
+    is not 0: a success has IoU above the threshold, which is at least 0)."""
+    return success_iou_pairs(preds, ground_truths, **thresholds) > 0.0
 
 
 def success_matrix(preds: np.ndarray, ground_truths: np.ndarray, **thresholds: float) -> np.ndarray:

@@ -321,14 +321,15 @@ def test_the_api_commands(bundle, service, scene_dir):
     assert set(answer["timing_ms"]) == set(shown["timing_ms"])
     for key in ("found", "image", "prompt", "truncated", "steps", "sampler", "seed"):
         assert answer[key] == shown[key], key
-    model = dict(shown["model"])
-    if "int8" not in json.loads((bundle / "manifest.json").read_text())["parity"]:
-        model["version"] = model["version"].removesuffix("-int8")  # int8 did not hold here: float32 is served
-    assert answer["model"] == model
+    # The README shows one machine's bundle: int8 where it holds there, else float32 (the
+    # version's "-int8" says which); this machine's `make bundle` may have chosen the other.
+    int8 = "int8" in json.loads((bundle / "manifest.json").read_text())["parity"]
+    version = shown["model"]["version"].removesuffix("-int8") + ("-int8" if int8 else "")
+    assert answer["model"] == shown["model"] | {"version": version}
     assert len(answer["grasps"]) == 3  # the README shows one of them
     # The README's numbers are the default model's real answer: same seed, same grasps, up
-    # to how the int8 kernels round on this CPU (0.4 px and 0.2° apart between a Xeon with
-    # VNNI, where the README's were measured, and an AVX2-only EPYC).
+    # to how the bundle's kernels round on this CPU (int8 on a Xeon with VNNI and float32 on
+    # an AVX2-only EPYC, where the README's were measured, were 0.4 px and 0.4° apart).
     assert answer["presence"] == pytest.approx(shown["presence"], abs=0.01)
     best, printed = answer["grasps"][0], shown["grasps"][0]
     for key, tolerance in (("x", 1.0), ("y", 1.0), ("width", 1.0), ("height", 1.0), ("angle", 1.0), ("score", 0.01)):

@@ -1,4 +1,4 @@
-"""The array forms of the metric (``iou_pairs``, ``success_pairs``, ``success_matrix``)
+"""The array forms of the metric (``iou_pairs``, ``success_pairs``, ``success_iou_pairs``, ``success_matrix``)
 against the scalar definitions they must equal: one metric, two speeds."""
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from core.grasp import (
     iou,
     iou_pairs,
     is_success,
+    success_iou_pairs,
     success_matrix,
     success_pairs,
 )
@@ -44,6 +45,8 @@ def test_iou_and_success_equal_the_scalar_ones_on_random_pairs(spread):
     scalar_success = np.array([is_success(x, [y]) for x, y in zip(a, b)])
     assert scalar_success.any() and not scalar_success.all()
     assert np.array_equal(success_pairs(ra, rb), scalar_success)
+    # the IoU where a success (what merge weighs its votes by), 0 elsewhere
+    assert np.max(np.abs(success_iou_pairs(ra, rb) - np.where(scalar_success, scalar_iou, 0.0))) < 1e-9
 
 
 def test_success_matrix_is_is_success_of_every_pair():

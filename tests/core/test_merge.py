@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bench.denoise import pairwise_merge as reference_merge  # the rule written out pair by pair, scalar tests
-from core.grasp import Grasp
+from core.grasp import Grasp, iou
 from core.merge import agree, cluster, merge, representative
 
 
@@ -44,12 +44,18 @@ def test_num_grasps_cuts_and_ties_keep_the_earlier_cluster():
     assert merge([], 3) == []
 
 
-def test_the_representative_agrees_with_the_most_members():
-    # Same place, angles -20, 0, 20, -5, 5: the one at 0 degrees is within 30 of all others
+def test_the_representative_has_the_largest_summed_iou_with_those_it_agrees_with():
+    # Same place, angles -20, 0, 20, -5, 5: 20 is 40 degrees from the first, -20
     members = [g(50, angle=-20), g(50, angle=0), g(50, angle=20), g(51, angle=-5), g(49, angle=5)]
-    assert cluster(members) == [[0, 1, 3, 4], [2]]  # 20 is 40 degrees from the first, -20
-    assert representative(members, [0, 1, 2, 3, 4]) == 1  # agrees with all 4 others
-    assert representative(members, [0, 1, 3, 4]) == 0  # all agree with all: the earliest
+    assert cluster(members) == [[0, 1, 3, 4], [2]]
+    assert representative(members, [0, 1, 2, 3, 4]) == 1  # the only one within 30 degrees of all others
+    # All three agree with each other, so a count of votes ties (and took the earliest, 0);
+    # by IoU 51 wins: 0.905 with 50 and 0.54 with 57, against 0.905 + 0.48 for 50.
+    trio = [g(50), g(51), g(57)]
+    assert all(agree(a, b) for a in trio for b in trio)
+    expected = [sum(iou(trio[i], trio[j]) for j in range(3) if j != i) for i in range(3)]
+    assert representative(trio, [0, 1, 2]) == 1 == expected.index(max(expected))
+    assert representative(trio, [0, 2]) == 0  # two: the earliest
 
 
 def test_the_rule_is_deterministic():
