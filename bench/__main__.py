@@ -26,8 +26,8 @@ PLOTS = ROOT / "docs" / "benchmarks"
 
 
 def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
-    """Export ``bundle`` (the served one, int8 where it holds) and its float32 source again unless both are of
-    ``checkpoint`` and of this software's format; returns what was done."""
+    """Export ``bundle`` (the served one: int8 where it holds) and its float32 source again
+    unless both are of ``checkpoint`` and of this software's format; returns what was done."""
     from core.manifest import FORMAT_VERSION, sha256_of
 
     manifest = bundle / "manifest.json"
