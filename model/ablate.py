@@ -30,9 +30,9 @@ ARMS = {
     "no 2-D positions": ["model.positional=false"],
     "no attention-centre coordinates": ["model.coords=false"],
     "no local features": ["model.local=false"],
-    # x_0 the grasp the noise points to, FiLM and 8 noise draws per condition (docs/model.md)
-    "coupled draw, FiLM, 8 draws": ["grasp_draw=coupled", "model.film=true", "draws_per_condition=8"],
-    "FiLM, 8 draws": ["model.film=true", "draws_per_condition=8"],
+    "no FiLM, 1 draw per condition": ["model.film=false", "draws_per_condition=1"],
+    # x_0 the grasp the noise points to (docs/model.md)
+    "coupled draw": ["grasp_draw=coupled"],
     "regression baseline": ["objective=regression"],
 }
 

@@ -56,11 +56,13 @@ class TrainConfig:
     detection_weight_cap: float = 4.0
     # how L_consistency and L_detection pick the grasp x_0 they noise: "uniform" = any of the
     # target's grasps at random, independently of z (the paper's; the score network always
-    # uses it); "coupled" = the grasp the noise z points to (model.losses.coupled_grasp): with
-    # model.film and draws_per_condition=8, better merged but not at one draw (docs/model.md)
+    # uses it); "coupled" = the grasp the noise z points to (model.losses.coupled_grasp):
+    # better merged but not at one draw (docs/model.md)
     grasp_draw: str = "uniform"
     coupling_scale: float = 0.5  # the noise's reach in coupled_grasp, in the grasps' RMS spread
-    draws_per_condition: int = 1  # noise draws (and grasps) per sample in L_score, L_consistency, L_detection
+    # noise draws (and grasps) per sample in L_score, L_consistency, L_detection: the heads
+    # cost little next to the encoder and fusion, so 8 draws learn faster per second (docs/model.md)
+    draws_per_condition: int = 8
     # bookkeeping
     seed: int = 0
     threads: int = 0  # 0: torch's default

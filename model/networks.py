@@ -49,7 +49,7 @@ class ModelConfig:
     grounding: bool = True
     coords: bool = True
     local: bool = True
-    film: bool = False  # y scales the x_t features of the score and consistency MLPs (FiLM)
+    film: bool = True  # y scales the x_t features of the score and consistency MLPs (FiLM)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -228,7 +228,9 @@ def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[s
     record = torch.load(path, map_location="cpu", weights_only=True)
     if record.get("format") != "llgd-weights/1":
         raise ValueError(f"{path} is not an LLGD weights file (format {record.get('format')!r})")
-    model = LLGD(ModelConfig(**record["model_config"]), NoiseSchedule.from_dict(record["schedule"]), record["objective"])
+    # Weights saved before ``film`` was a field were trained without it.
+    model_config = ModelConfig(**({"film": False} | record["model_config"]))
+    model = LLGD(model_config, NoiseSchedule.from_dict(record["schedule"]), record["objective"])
     model.load_state_dict(record["state_dict"])
     return model.eval(), {int(k): v for k, v in record["time_points"].items()}, record
 

@@ -30,7 +30,7 @@ TINY = dict(input_size=64, width=8, dim=32, heads=2, fusion_layers=1, condition_
 def bundle_dir(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("export")
     torch.manual_seed(0)
-    cfg = TrainConfig(model=ModelConfig(**TINY))
+    cfg = TrainConfig(model=ModelConfig(**TINY, film=False))  # the layout without FiLM; with it, below
     model = LLGD(cfg.model, NoiseSchedule()).eval()
     points = {1: [1000.0], 2: [1000.0, 100.0], 3: [1000.0, 300.0, 30.0]}
     save_weights(tmp / "model.pt", model, cfg, points, {"steps": 0, "train_minutes": 0.0, "hardware": "test"})

@@ -130,7 +130,7 @@ def test_one_shared_time_and_condition_row_is_the_same_as_it_repeated(coords, fi
 
 
 def test_film_starts_as_the_plain_mlp_and_then_makes_y_scale_x_t():
-    plain, film = tiny(), tiny(film=True)
+    plain, film = tiny(film=False), tiny(film=True)
     missing = film.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert sorted(missing) == sorted(f"{n}.film.{p}" for n in ("score.net", "consistency.F") for p in ("weight", "bias"))
     y = torch.randn(3, plain.encoder.condition_size)

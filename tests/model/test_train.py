@@ -180,14 +180,25 @@ def test_regression_baseline_trains(tmp_path):
     assert model.objective == "regression" and time_points == {1: [1000.0]}
 
 
-def test_coupled_grasp_draw_with_film_and_several_draws_per_condition_trains(tmp_path):
-    draw = "coupled"
-    run = train(tiny_config(tmp_path, f"grasp_draw={draw}", "draws_per_condition=3", "model.film=true", "max_steps=10")).parent
+def test_coupled_grasp_draw_trains(tmp_path):
+    run = train(tiny_config(tmp_path, "grasp_draw=coupled", "draws_per_condition=3", "max_steps=10")).parent
     rows = [r for r in _log(run) if r["kind"] == "train"]
     assert len(rows) == 2 and all(np.isfinite(r["detection"]) and np.isfinite(r["consistency"]) for r in rows)
     config = json.loads((run / "config.json").read_text())
-    assert (config["grasp_draw"], config["draws_per_condition"], config["model"]["film"]) == (draw, 3, True)
+    assert (config["grasp_draw"], config["draws_per_condition"], config["model"]["film"]) == ("coupled", 3, True)
     assert load_weights(run / WEIGHTS)[0].cfg.film
+
+
+def test_weights_from_before_film_load_without_it(tmp_path):
+    weights = train(tiny_config(tmp_path, "model.film=false", "draws_per_condition=1", "max_steps=5"))
+    record = torch.load(weights, weights_only=True)
+    del record["model_config"]["film"]  # as written before the field existed
+    torch.save(record, tmp_path / "old.pt")
+    old, time_points, _ = load_weights(tmp_path / "old.pt")
+    assert not old.cfg.film
+    samples = [s for s in SyntheticDataset("test_seen", 6) if s.present]
+    predict = lambda model: Predictor(model, TextFeatures(), time_points).predict(samples, "consistency", 3, seed=1)
+    assert predict(old) == predict(load_weights(weights)[0])
 
 
 def test_ddp_with_two_cpu_processes(tmp_path):
