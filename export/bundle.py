@@ -7,7 +7,8 @@
   and ``attention_mask`` (B,L) int64 -> ``condition`` y (B,D), ``presence`` (B,)
   probability, and what each sampler's network reads of y, computed once per condition:
   ``consistency_condition`` (B,Hc) and ``score_condition`` (B,Hs) (the networks'
-  ``condition_features``). The image encoder, the fusion and those layers.
+  ``condition_features``; with ``model.refine`` Hc includes the flattened refine map, which
+  consistency.onnx samples around each x_t). The image encoder, the fusion and those layers.
 - ``consistency.onnx``: ``x_t`` (B,G), ``t`` (R,) float32, ``consistency_condition`` (R,Hc)
   -> ``x0`` (B,G), with R = B (a time and a condition per row) or R = 1 (one for all B rows:
   the service's K hypotheses of a request). One step of Algorithm 1: f_θ.

@@ -63,6 +63,9 @@ class TrainConfig:
     # noise draws (and grasps) per sample in L_score, L_consistency, L_detection: the heads
     # cost little next to the encoder and fusion, so 8 draws learn faster per second (docs/model.md)
     draws_per_condition: int = 8
+    # start from a trained model.pt instead of a random initialisation (a fine-tune): the
+    # parameters it lacks (a module switched on since, such as ``model.refine``) keep theirs
+    init_from: str = ""
     # bookkeeping
     seed: int = 0
     threads: int = 0  # 0: torch's default

@@ -6,6 +6,7 @@
             └─ Grounding: pooled text queries the image tokens ─ attention A (B,N)
                  y = [pooled text, A-weighted image feature, A's centre (2), local features
                       sampled from the fine map around that centre]      condition (B,D)
+                      (+ with ``refine``: the fine map through a 1x1 conv, flattened)
     ScoreNet s_φ(x_t, t, y) and ConsistencyNet F_θ(x_t, t, y): MLPs over the three inputs
     f_θ = c_skip(t)·x_t + c_out(t)·F_θ                               (core/schedule.py)
 
@@ -13,7 +14,9 @@ Additions to the paper, each switchable in ``ModelConfig`` for the ablations:
 ``positional`` (2-D sinusoidal positions on the image tokens), ``grounding`` (the attention
 is supervised with the target's location, see model/losses.py), ``coords`` (A's centre is
 part of y, and the consistency network and the regression baseline predict the grasp
-centre as an offset from it), ``local`` (features sampled at A's centre are part of y).
+centre as an offset from it), ``local`` (features sampled at A's centre are part of y),
+``refine`` (y also carries a small feature map, and F_θ reads it around x_t's own grasp
+centre, so that a call at a small t sees where its hypothesis lies).
 """
 
 from __future__ import annotations
@@ -50,6 +53,13 @@ class ModelConfig:
     coords: bool = True
     local: bool = True
     film: bool = True  # y scales the x_t features of the score and consistency MLPs (FiLM)
+    # refine: y also carries a small feature map (the fine map through a 1x1 conv), and the
+    # consistency network reads a window of it at its input's own grasp centre, so that a
+    # step of Algorithm 1 from a small t can see where its hypothesis lies and correct it
+    refine: bool = False
+    refine_channels: int = 16
+    refine_grid: int = 5
+    refine_spacing: float = 3.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,6 +95,7 @@ class CNNEncoder(nn.Module):
         self.to_coarse = nn.Sequential(_down(2 * c, 4 * c), ResBlock(4 * c), ResBlock(4 * c))  # S/8
         self.proj = nn.Conv2d(4 * c, cfg.dim, 1)
         self.fine_channels = 2 * c
+        self.fine_stride = 4
         self.stride = 8
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -148,7 +159,7 @@ class ViTEncoder(nn.Module):
         self.blocks = nn.ModuleList(Block(cfg.dim, cfg.heads, cross=False) for _ in range(cfg.vit_depth))
         self.norm = nn.LayerNorm(cfg.dim)
         self.fine_channels = cfg.dim
-        self.stride = cfg.vit_patch
+        self.fine_stride = self.stride = cfg.vit_patch
 
     def forward(self, image):
         grid = self.patch(image)  # (B, d, S/p, S/p)
@@ -168,6 +179,14 @@ def sinusoidal_2d(h: int, w: int, dim: int) -> torch.Tensor:
     px, py = xs.reshape(-1, 1) * freqs, ys.reshape(-1, 1) * freqs
     pe = torch.cat([px.sin(), px.cos(), py.sin(), py.cos()], dim=1)
     return F.pad(pe, (0, dim - pe.shape[1]))
+
+
+def sampling_window(grid: int, spacing: float, input_size: int) -> torch.Tensor:
+    """(grid², 2) offsets of a grid x grid window of samples ``spacing`` input pixels apart,
+    in grid_sample's [-1, 1] units of the input (x, y)."""
+    offsets = (torch.arange(grid, dtype=torch.float32) - (grid - 1) / 2) * spacing
+    oy, ox = torch.meshgrid(offsets, offsets, indexing="ij")
+    return torch.stack([ox, oy], -1).reshape(-1, 2) * 2 / input_size
 
 
 # --- the condition: encoder + fusion + grounding ------------------------------------------
@@ -195,18 +214,29 @@ class ConditionEncoder(nn.Module):
         self.ground_k = nn.Linear(cfg.dim, cfg.dim)
         parts = 2 * cfg.dim
         if cfg.local:
-            offsets = (torch.arange(cfg.local_grid, dtype=torch.float32) - (cfg.local_grid - 1) / 2) * cfg.local_spacing
-            oy, ox = torch.meshgrid(offsets, offsets, indexing="ij")
-            # Window offsets in grid_sample's [-1, 1] units of the input.
-            self.register_buffer("window", torch.stack([ox, oy], -1).reshape(1, -1, 1, 2) * 2 / cfg.input_size, persistent=False)
+            window = sampling_window(cfg.local_grid, cfg.local_spacing, cfg.input_size)
+            self.register_buffer("window", window.reshape(1, -1, 1, 2), persistent=False)
             self.local_proj = nn.Linear(self.image.fine_channels * cfg.local_grid**2, cfg.dim)
             parts += cfg.dim
         self.mix = nn.Sequential(nn.Linear(parts + 2 * cfg.coords, cfg.condition_dim), nn.GELU(), nn.Linear(cfg.condition_dim, cfg.condition_dim))
         self.presence = nn.Sequential(nn.Linear(cfg.condition_dim + 1, 128), nn.GELU(), nn.Linear(128, 1))
+        self.map_side = cfg.input_size // self.image.fine_stride
+        if cfg.refine:
+            self.refine_proj = nn.Conv2d(self.image.fine_channels, cfg.refine_channels, 1)
+
+    @property
+    def vector_size(self) -> int:
+        """y's first entries: what the score, consistency and regression MLPs read."""
+        return self.cfg.condition_dim + 2 * self.cfg.coords
+
+    @property
+    def map_size(self) -> int:
+        """y's last entries with ``refine``: the flattened refine map (C, side, side)."""
+        return self.cfg.refine * self.cfg.refine_channels * self.map_side**2
 
     @property
     def condition_size(self) -> int:
-        return self.cfg.condition_dim + 2 * self.cfg.coords
+        return self.vector_size + self.map_size
 
     def forward(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor):
         """image (B,3,S,S) normalised; text (B,L,384) MiniLM features; text_mask (B,L) 0/1."""
@@ -237,7 +267,9 @@ class ConditionEncoder(nn.Module):
         y = self.mix(torch.cat(parts, -1))
         presence = self.presence(torch.cat([y, logits.max(-1, keepdim=True).values], -1)).squeeze(-1)
         if cfg.coords:
-            y = torch.cat([y, centre], -1)  # the last 2 entries of y are A's centre
+            y = torch.cat([y, centre], -1)  # y's vector ends with A's centre
+        if cfg.refine:
+            y = torch.cat([y, self.refine_proj(fine).flatten(1)], -1)
         return y, presence, logits
 
 
@@ -286,14 +318,17 @@ class GraspMLP(nn.Module):
     def condition_features(self, y: torch.Tensor) -> torch.Tensor:
         """(R, h [+ h/2]): y_net(y) through the head's y columns, with the head's bias (and
         with ``film``, the scales γ(y) of the x_t features)."""
-        w, yf = self.head[0].weight, self.y_net(y)
+        w, yf = self.head[0].weight, self.y_net(y[:, : self.y_net[0].in_features])  # y's vector part
         features = F.linear(yf, w[:, 2 * self._part:], self.head[0].bias)
         return features if self.film is None else torch.cat([features, self.film(yf)], -1)
 
-    def step(self, x_t: torch.Tensor, t: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """The MLP from x_t (B, G), t (R,) and ``condition_features`` (R, h), R = B or 1."""
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, features: torch.Tensor, x_extra: torch.Tensor | None = None) -> torch.Tensor:
+        """The MLP from x_t (B, G), t (R,) and ``condition_features`` (R, h), R = B or 1;
+        ``x_extra`` (B, h/2), if given, is added to x_t's features (``refine``)."""
         h, w = self._part, self.head[0].weight
         x_features = self.x_net(x_t)
+        if x_extra is not None:
+            x_features = x_features + x_extra
         if self.film is not None:
             features, gamma = features[:, : -h], features[:, -h:]
             x_features = x_features * (1.0 + gamma)
@@ -307,31 +342,63 @@ class GraspMLP(nn.Module):
 
 
 class ConsistencyNet(nn.Module):
-    """f_θ(x_t, t, y) = c_skip(t)·x_t + c_out(t)·F_θ(x_t, t, y): f_θ(x, ε, y) = x exactly."""
+    """f_θ(x_t, t, y) = c_skip(t)·x_t + c_out(t)·F_θ(x_t, t, y): f_θ(x, ε, y) = x exactly.
 
-    def __init__(self, cfg: ModelConfig, condition_size: int, schedule: NoiseSchedule) -> None:
+    With ``refine``, F_θ also reads the refine map (y's tail) in a window around x_t's
+    grasp centre, scaled back to the image by 1 / sqrt(α_t): at a small t that is within a
+    few pixels of the grasp the step is about to place, at a large t far outside the image
+    (the window reads zeros there, and F_θ is the plain network)."""
+
+    def __init__(self, cfg: ModelConfig, vector_size: int, schedule: NoiseSchedule, map_side: int = 0) -> None:
         super().__init__()
         self.schedule = schedule
         self.coords = cfg.coords
-        self.F = GraspMLP(cfg, condition_size, schedule.T)
+        self.vector_size = vector_size
+        self.F = GraspMLP(cfg, vector_size, schedule.T)
+        self.refine = cfg.refine
+        if cfg.refine:
+            self.map_shape = (cfg.refine_channels, map_side)
+            self.register_buffer("window", sampling_window(cfg.refine_grid, cfg.refine_spacing, cfg.input_size), persistent=False)
+            # zero-initialised: a model without refine, given this branch, starts unchanged
+            self.refine_in = nn.Linear(cfg.refine_channels * cfg.refine_grid**2, cfg.hidden // 2)
+            nn.init.zeros_(self.refine_in.weight), nn.init.zeros_(self.refine_in.bias)
 
     def forward(self, x_t, t, y):
         """x_t (B, G), t (R,), y (R, D), R = B or 1 (``GraspMLP.forward``)."""
         return self.step(x_t, t, self.condition_features(y))
 
     def condition_features(self, y):
-        """(R, h [+ 2]): what ``step`` reads of y: F_θ's condition block, and with ``coords``
-        the attention centre (y's last two entries)."""
-        features = self.F.condition_features(y)
-        return torch.cat([features, y[:, -2:]], -1) if self.coords else features
+        """(R, h [+ 2] [+ map]): what ``step`` reads of y: F_θ's condition block, with
+        ``coords`` the attention centre (the end of y's vector), with ``refine`` the map."""
+        parts = [self.F.condition_features(y)]
+        if self.coords:
+            parts.append(y[:, self.vector_size - 2 : self.vector_size])
+        if self.refine:
+            parts.append(y[:, self.vector_size :])
+        return torch.cat(parts, -1)
+
+    def _look(self, x_t: torch.Tensor, t: torch.Tensor, fmap: torch.Tensor) -> torch.Tensor:
+        """(B, C·K): the refine map (R, C, side, side) sampled in the window around each
+        row's grasp centre x_t[:, :2] / sqrt(α_t); row b reads condition b // (B / R)."""
+        r, (c, side) = fmap.shape[0], self.map_shape
+        centre = x_t[:, :2] / self.schedule.alpha(t).sqrt()  # (B, 2), t (R, 1) broadcasts
+        where = (centre.unsqueeze(1) + self.window).reshape(r, -1, 1, 2)  # (R, (B/R)·K, 1, 2)
+        seen = F.grid_sample(fmap.reshape(r, c, side, side), where, mode="bilinear", padding_mode="zeros", align_corners=False)
+        k = self.window.shape[0]
+        return seen.reshape(r, c, -1, k).permute(0, 2, 1, 3).reshape(-1, c * k)  # (B, C·K)
 
     def step(self, x_t, t, features):
         """f_θ from x_t (B, G), t (R,) and ``condition_features`` (R, ·)."""
         t = t.float().unsqueeze(-1)
         c_skip = self.schedule.c_skip(t)
+        looked = None
+        if self.refine:
+            c, side = self.map_shape
+            features, fmap = features[:, : -c * side * side], features[:, -c * side * side :]
+            looked = self.refine_in(self._look(x_t, t, fmap))
         if self.coords:
             features, centre = features[:, :-2], features[:, -2:]
-        f = c_skip * x_t + self.schedule.c_out(t) * self.F.step(x_t, t, features)
+        f = c_skip * x_t + self.schedule.c_out(t) * self.F.step(x_t, t, features, looked)
         if self.coords:
             # Away from eps the grasp centre is predicted as an offset from the attention
             # centre: (1 - c_skip) vanishes at eps, so f(x, eps, y) = x still holds exactly.
@@ -343,10 +410,10 @@ class ScoreNet(nn.Module):
     """s_φ(x_t, t, y) ≈ ∇ log p(x_t | y), parameterised through the noise it removes:
     s = -ε̂ / sqrt(1 - α_t), with ε̂ from the MLP (the usual, well-scaled choice)."""
 
-    def __init__(self, cfg: ModelConfig, condition_size: int, schedule: NoiseSchedule) -> None:
+    def __init__(self, cfg: ModelConfig, vector_size: int, schedule: NoiseSchedule) -> None:
         super().__init__()
         self.schedule = schedule
-        self.net = GraspMLP(cfg, condition_size, schedule.T)
+        self.net = GraspMLP(cfg, vector_size, schedule.T)
 
     def forward(self, x_t, t, y):
         return self.step(x_t, t, self.condition_features(y))
@@ -363,13 +430,15 @@ class ScoreNet(nn.Module):
 class RegressionHead(nn.Module):
     """The direct-regression baseline: y -> x_0 with the same condition encoder."""
 
-    def __init__(self, cfg: ModelConfig, condition_size: int) -> None:
+    def __init__(self, cfg: ModelConfig, vector_size: int) -> None:
         super().__init__()
         h = cfg.hidden
         self.coords = cfg.coords
-        self.net = nn.Sequential(nn.Linear(condition_size, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, GRASP_VECTOR_SIZE))
+        self.vector_size = vector_size
+        self.net = nn.Sequential(nn.Linear(vector_size, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, GRASP_VECTOR_SIZE))
 
     def forward(self, y):
+        y = y[:, : self.vector_size]  # y's vector part (a refine map, if any, is not read)
         out = self.net(y)
         return out + F.pad(y[:, -2:], (0, GRASP_VECTOR_SIZE - 2)) if self.coords else out
 
@@ -383,9 +452,9 @@ class LLGD(nn.Module):
             raise ValueError(f"objective must be 'consistency' or 'regression', got {objective!r}")
         self.cfg, self.schedule, self.objective = cfg, schedule, objective
         self.encoder = ConditionEncoder(cfg)
-        d = self.encoder.condition_size
+        d = self.encoder.vector_size
         if objective == "consistency":
             self.score = ScoreNet(cfg, d, schedule)
-            self.consistency = ConsistencyNet(cfg, d, schedule)
+            self.consistency = ConsistencyNet(cfg, d, schedule, self.encoder.map_side)
         else:
             self.regression = RegressionHead(cfg, d)

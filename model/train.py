@@ -223,13 +223,30 @@ def save_weights(path: Path, ema: LLGD, cfg: TrainConfig, time_points: dict[int,
     )
 
 
+def initialise_from(model: LLGD, path: str | Path) -> str:
+    """Load a ``model.pt``'s weights into ``model`` (a fine-tune's start). Only parameters
+    of modules the weights lack may stay as initialised; anything else that does not match
+    is an error. Returns what was loaded, for the log."""
+    record = torch.load(path, map_location="cpu", weights_only=True)
+    if record.get("format") != "llgd-weights/1":
+        raise ValueError(f"init_from: {path} is not an LLGD weights file (format {record.get('format')!r})")
+    if record["objective"] != model.objective:
+        raise ValueError(f"init_from: {path} holds a {record['objective']!r} model, this run trains {model.objective!r}")
+    result = model.load_state_dict(record["state_dict"], strict=False)
+    if result.unexpected_keys:
+        raise ValueError(f"init_from: {path} has parameters this model lacks: {', '.join(result.unexpected_keys[:5])}")
+    missing = result.missing_keys
+    kept = f"; newly initialised: {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}" if missing else ""
+    return f"init_from: {path} ({record.get('steps', '?')} steps){kept}"
+
+
 def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[str, Any]]:
     """(model in eval mode, time points, the whole record) from a ``model.pt``."""
     record = torch.load(path, map_location="cpu", weights_only=True)
     if record.get("format") != "llgd-weights/1":
         raise ValueError(f"{path} is not an LLGD weights file (format {record.get('format')!r})")
-    # Weights saved before ``film`` was a field were trained without it.
-    model_config = ModelConfig(**({"film": False} | record["model_config"]))
+    # Weights saved before ``film`` or ``refine`` were fields were trained without them.
+    model_config = ModelConfig(**({"film": False, "refine": False} | record["model_config"]))
     model = LLGD(model_config, NoiseSchedule.from_dict(record["schedule"]), record["objective"])
     model.load_state_dict(record["state_dict"])
     return model.eval(), {int(k): v for k, v in record["time_points"].items()}, record
@@ -279,7 +296,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     val_samples = list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed)) if main_rank else []
 
     draw_p = draw_probabilities(data, cfg.part_balance)
-    model = LLGD(cfg.model, schedule_of(cfg), cfg.objective).to(device, memory_format=torch.channels_last)
+    model = LLGD(cfg.model, schedule_of(cfg), cfg.objective)
+    if cfg.init_from and not (resume and (run / CHECKPOINT).exists()):
+        log(initialise_from(model, cfg.init_from))
+    model = model.to(device, memory_format=torch.channels_last)
     ema = copy.deepcopy(model).eval().requires_grad_(False)  # evaluated and exported
     target = copy.deepcopy(model).eval().requires_grad_(False)  # θ⁻ of L_consistency
     objective = Objective(model, cfg).to(device)

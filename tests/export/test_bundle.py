@@ -56,6 +56,22 @@ def test_a_film_model_exports_and_passes_parity(tmp_path):
     assert enc.consistency.shape == (1, hidden + hidden // 2 + 2) and enc.score.shape == (1, hidden + hidden // 2)
 
 
+def test_a_refine_model_exports_and_passes_parity(tmp_path):
+    """With ``refine``, the consistency network's condition carries the refine map, and its
+    graph samples the map at each x_t (ONNX GridSample): parity at R = 1 and R = B."""
+    torch.manual_seed(0)
+    cfg = TrainConfig(model=ModelConfig(**TINY, refine=True, refine_channels=4))
+    model = LLGD(cfg.model, NoiseSchedule()).eval()
+    torch.nn.init.normal_(model.consistency.refine_in.weight, std=0.3)  # away from the zero initialisation
+    save_weights(tmp_path / "model.pt", model, cfg, {1: [1000.0], 2: [1000.0, 20.0], 3: [1000.0, 300.0, 20.0]}, {"steps": 0, "train_minutes": 0.0, "hardware": "test"})
+    out = tmp_path / "bundle"
+    assert export_main(["--checkpoint", str(tmp_path / "model.pt"), "--out", str(out), "--parity-samples", "6"]) == 0
+    assert load_manifest(out).parity["passed"]
+    enc = Bundle(out).encode([np.zeros((64, 64, 3), np.uint8)], ["pick up the ball"])
+    hidden, side = TINY["hidden"], 64 // 4
+    assert enc.consistency.shape == (1, hidden + hidden // 2 + 2 + 4 * side * side)
+
+
 def test_bundle_holds_the_contract(bundle_dir):
     names = {p.name for p in bundle_dir.iterdir()}
     assert names == {"text.onnx", "encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json", "manifest.json"}

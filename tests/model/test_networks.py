@@ -63,10 +63,10 @@ def test_shapes(encoder, text):
     assert model.score(x, t, y).shape == (2, GRASP_VECTOR_SIZE)
 
 
-@pytest.mark.parametrize("coords, film", [(True, False), (False, False), (True, True)])
-def test_boundary_condition_holds_exactly(coords, film):
+@pytest.mark.parametrize("coords, film, refine", [(True, False, False), (False, False, False), (True, True, False), (True, True, True)])
+def test_boundary_condition_holds_exactly(coords, film, refine):
     """f_θ(x, ε, y) == x to the last bit, whatever x and y (c_skip(ε) = 1, c_out(ε) = 0)."""
-    model = tiny(coords=coords, film=film)
+    model = tiny(coords=coords, film=film, refine=refine)
     y = torch.randn(5, model.encoder.condition_size) * 3
     x = torch.randn(5, GRASP_VECTOR_SIZE) * 2
     eps = torch.full((5,), model.schedule.eps)
@@ -151,3 +151,59 @@ def test_score_network_scales_like_a_score():
     alpha = model.schedule.alpha(torch.tensor([2.0, 900.0]))
     assert torch.allclose(s, -eps_hat / (1 - alpha).sqrt()[:, None], rtol=1e-5)
     assert np.isfinite(s.detach().numpy()).all()
+
+
+def _randomise(linear: torch.nn.Linear) -> None:
+    """Away from the zero initialisation; the bias stays 0, so a window of zeros adds 0."""
+    torch.nn.init.normal_(linear.weight, std=0.3)
+
+
+def test_refine_starts_unchanged_and_reads_the_map_where_x_t_lies(text):
+    """``refine`` adds a map to y and a zero-initialised branch to F_θ: a model without it,
+    loaded into one with it, gives the same f_θ; once trained, f_θ at a small t depends on
+    the map around x_t's centre, and at T (x_T / sqrt(α_T) far outside the image) not."""
+    plain, refined = tiny(), tiny(refine=True, refine_channels=4)
+    missing = refined.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert sorted(missing) == ["consistency.refine_in.bias", "consistency.refine_in.weight",
+                               "encoder.refine_proj.bias", "encoder.refine_proj.weight"]
+    enc = refined.encoder
+    assert enc.condition_size == enc.vector_size + 4 * (64 // 4) ** 2
+    feats, mask = text.batch(["grasp the mug", "grasp the knife"])
+    image = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        y_plain, y = plain.encoder(image, feats, mask)[0], refined.encoder(image, feats, mask)[0]
+        assert torch.equal(y[:, : enc.vector_size], y_plain)
+        x = torch.rand(2, GRASP_VECTOR_SIZE) - 0.5  # centres inside the image
+        small, big = torch.tensor([20.0, 20.0]), torch.tensor([1000.0, 1000.0])
+        for t in (small, big):
+            assert torch.equal(refined.consistency(x, t, y), plain.consistency(x, t, y_plain))
+        _randomise(refined.consistency.refine_in)
+        assert not torch.allclose(refined.consistency(x, small, y), plain.consistency(x, small, y_plain))
+        x_far = x.clone()
+        x_far[:, :2] = x_far[:, :2].sign() * 0.2 + x_far[:, :2]  # |centre| >= 0.2: / sqrt(α_T) = 0.007 is outside
+        assert torch.allclose(refined.consistency(x_far, big, y), plain.consistency(x_far, big, y_plain), atol=1e-6)
+        # the map matters only near x_t: changing it far from every x_t's window changes nothing
+        y_other = y.clone()
+        side = enc.map_side
+        fmap = y_other[:, enc.vector_size :].reshape(2, 4, side, side)
+        fmap[..., : side // 2, :] += 5.0  # the top half (input y < 0)
+        x_low = x.clone()
+        x_low[:, 1] = 0.7  # every window in the bottom half
+        assert torch.allclose(refined.consistency(x_low, small, y_other), refined.consistency(x_low, small, y), atol=1e-6)
+        x_high = x_low.clone()
+        x_high[:, 1] = -0.7
+        assert not torch.allclose(refined.consistency(x_high, small, y_other), refined.consistency(x_high, small, y))
+
+
+def test_refine_with_one_shared_condition_row_is_the_same_as_it_repeated():
+    """The service's K hypotheses share one condition row: each still reads the map at its
+    own x_t, the same as with the row repeated, and the same as one row at a time."""
+    model = tiny(refine=True, refine_channels=4)
+    _randomise(model.consistency.refine_in)
+    y = torch.randn(2, model.encoder.condition_size)
+    x = torch.rand(6, GRASP_VECTOR_SIZE) - 0.5
+    t = torch.tensor([30.0])
+    with torch.no_grad():
+        per_row = model.consistency(x, t.expand(6), y.repeat_interleave(3, 0))
+        for i in range(2):
+            assert torch.allclose(model.consistency(x[3 * i : 3 * i + 3], t, y[i : i + 1]), per_row[3 * i : 3 * i + 3], atol=1e-6)

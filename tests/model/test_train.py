@@ -201,6 +201,25 @@ def test_weights_from_before_film_load_without_it(tmp_path):
     assert predict(old) == predict(load_weights(weights)[0])
 
 
+def test_fine_tune_from_weights_switches_refine_on(trained, tmp_path):
+    """``init_from``: a run starts from a model.pt, and a module switched on since
+    (``refine``) starts at its own initialisation and trains; a weights file of another
+    objective is refused."""
+    start = trained / WEIGHTS
+    run = train(tiny_config(tmp_path, f"init_from={start}", "model.refine=true", "model.refine_channels=4",
+                            "max_steps=6", "log_every=1", "tune_steps=1")).parent
+    fresh_run = train(tiny_config(tmp_path / "fresh", "model.refine=true", "model.refine_channels=4",
+                                  "max_steps=6", "log_every=1", "tune_steps=1")).parent
+    # started from trained weights, the first step's losses are those of a trained model
+    first = lambda run: [r for r in _log(run) if r["kind"] == "train"][0]["detection"]
+    assert first(run) < first(fresh_run), (first(run), first(fresh_run))
+    assert json.loads((run / "config.json").read_text())["init_from"] == str(start)
+    tuned = load_weights(run / WEIGHTS)[0]
+    assert tuned.cfg.refine and tuned.consistency.refine_in.weight.abs().sum() > 0  # the branch trained
+    with pytest.raises(ValueError, match="regression"):
+        train(tiny_config(tmp_path / "wrong", f"init_from={start}", "objective=regression", "max_steps=1"))
+
+
 def test_ddp_with_two_cpu_processes(tmp_path):
     """torchrun, 2 processes, gloo: both ranks take part and stop together."""
     overrides = TINY + [f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}", "max_steps=10", "threads=1"]
