@@ -63,6 +63,10 @@ class TrainConfig:
     # noise draws (and grasps) per sample in L_score, L_consistency, L_detection: the heads
     # cost little next to the encoder and fusion, so 8 draws learn faster per second (docs/model.md)
     draws_per_condition: int = 8
+    # this share of L_consistency's and L_detection's draws of t_i from the intervals below
+    # small_t_max (0: all uniform, the paper's); small t is the model's weakest (docs/model.md)
+    small_t_fraction: float = 0.0
+    small_t_max: float = 50.0
     # start from a trained model.pt instead of a random initialisation (a fine-tune): the
     # parameters it lacks (a module switched on since, such as ``model.refine``) keep theirs
     init_from: str = ""

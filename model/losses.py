@@ -75,6 +75,17 @@ def coupled_grasp(z: torch.Tensor, grasps: torch.Tensor, mask: torch.Tensor, sca
     return grasps[torch.arange(len(grasps), device=grasps.device), d.argmin(1)]
 
 
+def interval_draw(boundaries: torch.Tensor, b: int, small_fraction: float = 0.0, small_max: float = 0.0) -> torch.Tensor:
+    """(b,) indices i of [t_i, t_{i+1}]: uniform (the paper's), except that a share
+    ``small_fraction`` is uniform over the intervals with t_{i+1} <= ``small_max``."""
+    i = torch.randint(0, len(boundaries) - 1, (b,), device=boundaries.device)
+    if small_fraction > 0:
+        below = max(1, int((boundaries[1:] <= small_max).sum()))
+        pick = torch.rand(b, device=boundaries.device) < small_fraction
+        i = torch.where(pick, torch.randint(0, below, (b,), device=boundaries.device), i)
+    return i
+
+
 def objective_losses(
     model: LLGD,
     target_model: LLGD | None,
@@ -86,6 +97,7 @@ def objective_losses(
     grasp_draw: str = "uniform",
     coupling_scale: float = 0.5,
     draws: int = 1,
+    small_t: tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, torch.Tensor]:
     """All losses of one batch, unweighted; targets of absent prompts only train presence."""
     schedule: NoiseSchedule = model.schedule
@@ -122,7 +134,7 @@ def objective_losses(
 
     # L_consistency: i ~ U{1..N-1}; x̂_{t_i} is one Euler step of the PF-ODE with the
     # teacher s_φ from x_{t_{i+1}}; the target f_θ⁻ is an EMA of θ, without gradient.
-    i = torch.randint(0, len(boundaries) - 1, (b,), device=x0.device)
+    i = interval_draw(boundaries, b, *small_t)
     t_lo, t_hi = boundaries[i], boundaries[i + 1]
     z = torch.randn_like(x0)
     if grasp_draw == "coupled":  # x_0 follows z (see coupled_grasp); the score network keeps the uniform draw

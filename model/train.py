@@ -72,7 +72,8 @@ class Objective(nn.Module):
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16 and batch.image.device.type == "cpu"):
             return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma,
                                    self.cfg.detection_weighting, self.cfg.detection_weight_cap,
-                                   self.cfg.grasp_draw, self.cfg.coupling_scale, self.cfg.draws_per_condition)
+                                   self.cfg.grasp_draw, self.cfg.coupling_scale, self.cfg.draws_per_condition,
+                                   (self.cfg.small_t_fraction, self.cfg.small_t_max))
 
 
 def total_loss(losses: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tensor:

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from core.sampler import check_time_points
+from core.schedule import NoiseSchedule
 from model.config import TrainConfig, apply_overrides
 from model.data.synthetic import SyntheticDataset
 from model.predict import Predictor
@@ -279,6 +280,18 @@ def test_coupled_grasp_is_chosen_by_the_noise_of_the_centre_alone():
     assert torch.equal(chosen, coupled_grasp(z_other, grasps, mask, 0.5))  # only z's first two count
     assert torch.equal(chosen[:, 0] > 0, z[:, 0] > 0)  # the centre's noise, projected on the barrel, picks
     assert set(chosen[:, 0].tolist()) == set(grasps[0, :, 0].tolist())  # each grasp gets some of the noise
+
+
+def test_interval_draw_puts_its_share_below_small_max():
+    from model.losses import interval_draw
+
+    torch.manual_seed(0)
+    boundaries = torch.tensor(NoiseSchedule().boundaries(2000), dtype=torch.float32)
+    plain = boundaries[interval_draw(boundaries, 20_000) + 1]
+    mixed = boundaries[interval_draw(boundaries, 20_000, 0.5, 50.0) + 1]
+    assert abs((plain <= 50).float().mean().item() - 0.049) < 0.01  # uniform: 49 of 1000 units
+    assert abs((mixed <= 50).float().mean().item() - (0.5 + 0.5 * 0.049)) < 0.015
+    assert mixed.min() >= boundaries[1] and mixed.max() <= boundaries[-1]
 
 
 def test_uniform_grasp_never_draws_padding():
