@@ -48,6 +48,7 @@ class ModelConfig:
     hidden: int = 256  # MLP width of the score and consistency networks
     local_grid: int = 5  # local features: a local_grid x local_grid window ...
     local_spacing: float = 4.0  # ... of samples this many input pixels apart
+    local_stride: int = 4  # ... read from the stride-4 map, or (2, the CNN only) the stride-2 one
     positional: bool = True
     grounding: bool = True
     coords: bool = True
@@ -94,14 +95,16 @@ class CNNEncoder(nn.Module):
         self.to_fine = nn.Sequential(_down(3, c), _down(c, 2 * c), ResBlock(2 * c))  # S/4
         self.to_coarse = nn.Sequential(_down(2 * c, 4 * c), ResBlock(4 * c), ResBlock(4 * c))  # S/8
         self.proj = nn.Conv2d(4 * c, cfg.dim, 1)
+        self.half_channels = c
         self.fine_channels = 2 * c
         self.fine_stride = 4
         self.stride = 8
 
-    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        fine = self.to_fine(image)  # (B, 2c, S/4, S/4)
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        half = self.to_fine[0](image)  # (B, c, S/2, S/2): the first stage, kept for local_stride=2
+        fine = self.to_fine[1:](half)  # (B, 2c, S/4, S/4)
         coarse = self.proj(self.to_coarse(fine))  # (B, d, S/8, S/8)
-        return fine, coarse
+        return fine, coarse, half
 
 
 class Attention(nn.Module):
@@ -168,7 +171,7 @@ class ViTEncoder(nn.Module):
         for blk in self.blocks:
             x = blk(x)
         coarse = self.norm(x).transpose(1, 2).reshape(b, d, gh, gw)
-        return coarse, coarse
+        return coarse, coarse, coarse
 
 
 def sinusoidal_2d(h: int, w: int, dim: int) -> torch.Tensor:
@@ -216,7 +219,10 @@ class ConditionEncoder(nn.Module):
         if cfg.local:
             window = sampling_window(cfg.local_grid, cfg.local_spacing, cfg.input_size)
             self.register_buffer("window", window.reshape(1, -1, 1, 2), persistent=False)
-            self.local_proj = nn.Linear(self.image.fine_channels * cfg.local_grid**2, cfg.dim)
+            if cfg.local_stride not in (2, 4) or (cfg.local_stride == 2 and cfg.encoder != "cnn"):
+                raise ValueError(f"local_stride must be 4, or 2 with the CNN encoder; got {cfg.local_stride} ({cfg.encoder})")
+            channels = self.image.half_channels if cfg.local_stride == 2 else self.image.fine_channels
+            self.local_proj = nn.Linear(channels * cfg.local_grid**2, cfg.dim)
             parts += cfg.dim
         self.mix = nn.Sequential(nn.Linear(parts + 2 * cfg.coords, cfg.condition_dim), nn.GELU(), nn.Linear(cfg.condition_dim, cfg.condition_dim))
         self.presence = nn.Sequential(nn.Linear(cfg.condition_dim + 1, 128), nn.GELU(), nn.Linear(128, 1))
@@ -241,7 +247,7 @@ class ConditionEncoder(nn.Module):
     def forward(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor):
         """image (B,3,S,S) normalised; text (B,L,384) MiniLM features; text_mask (B,L) 0/1."""
         cfg = self.cfg
-        fine, coarse = self.image(image)
+        fine, coarse, half = self.image(image)
         tokens = coarse.flatten(2).transpose(1, 2)  # (B, N, d)
         if cfg.positional:
             tokens = tokens + self.pos
@@ -260,7 +266,7 @@ class ConditionEncoder(nn.Module):
         parts = [pooled, glimpse]
         if cfg.local:
             where = centre.reshape(-1, 1, 1, 2) + self.window  # (B, K, 1, 2)
-            local = F.grid_sample(fine, where, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C4, K, 1)
+            local = F.grid_sample(half if cfg.local_stride == 2 else fine, where, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C4, K, 1)
             parts.append(self.local_proj(local.flatten(1)))
         if cfg.coords:
             parts.append(centre)

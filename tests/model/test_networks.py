@@ -207,3 +207,18 @@ def test_refine_with_one_shared_condition_row_is_the_same_as_it_repeated():
         per_row = model.consistency(x, t.expand(6), y.repeat_interleave(3, 0))
         for i in range(2):
             assert torch.allclose(model.consistency(x[3 * i : 3 * i + 3], t, y[i : i + 1]), per_row[3 * i : 3 * i + 3], atol=1e-6)
+
+
+def test_local_window_can_read_the_stride_2_map(text):
+    """``local_stride=2``: the local window reads the CNN's first stage (S/2, c channels);
+    the ViT has no such map and is refused."""
+    fine, half = tiny(), tiny(local_stride=2, local_spacing=2.0)
+    assert half.encoder.local_proj.in_features == TINY["width"] * TINY["local_grid"] ** 2
+    assert fine.encoder.local_proj.in_features == 2 * TINY["width"] * TINY["local_grid"] ** 2
+    feats, mask = text.batch(["grasp the mug"])
+    y = half.encoder(torch.randn(1, 3, 64, 64), feats, mask)[0]
+    assert y.shape == (1, half.encoder.condition_size)
+    with pytest.raises(ValueError, match="local_stride"):
+        tiny(encoder="vit", local_stride=2)
+    with pytest.raises(ValueError, match="local_stride"):
+        tiny(local_stride=3)
