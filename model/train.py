@@ -228,9 +228,7 @@ def initialise_from(model: LLGD, path: str | Path) -> str:
     """Load a ``model.pt``'s weights into ``model`` (a fine-tune's start). Only parameters
     of modules the weights lack may stay as initialised; anything else that does not match
     is an error. Returns what was loaded, for the log."""
-    record = torch.load(path, map_location="cpu", weights_only=True)
-    if record.get("format") != "llgd-weights/1":
-        raise ValueError(f"init_from: {path} is not an LLGD weights file (format {record.get('format')!r})")
+    record = read_record(path)
     if record["objective"] != model.objective:
         raise ValueError(f"init_from: {path} holds a {record['objective']!r} model, this run trains {model.objective!r}")
     result = model.load_state_dict(record["state_dict"], strict=False)
@@ -241,13 +239,19 @@ def initialise_from(model: LLGD, path: str | Path) -> str:
     return f"init_from: {path} ({record.get('steps', '?')} steps){kept}"
 
 
-def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[str, Any]]:
-    """(model in eval mode, time points, the whole record) from a ``model.pt``."""
+def read_record(path: str | Path) -> dict[str, Any]:
+    """A ``model.pt``'s record, checked to be one."""
     record = torch.load(path, map_location="cpu", weights_only=True)
     if record.get("format") != "llgd-weights/1":
         raise ValueError(f"{path} is not an LLGD weights file (format {record.get('format')!r})")
-    # Weights saved before ``film`` or ``refine`` were fields were trained without them.
-    model_config = ModelConfig(**({"film": False, "refine": False} | record["model_config"]))
+    return record
+
+
+def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[str, Any]]:
+    """(model in eval mode, time points, the whole record) from a ``model.pt``."""
+    record = read_record(path)
+    # Weights saved before ``film`` was a field were trained without it.
+    model_config = ModelConfig(**({"film": False} | record["model_config"]))
     model = LLGD(model_config, NoiseSchedule.from_dict(record["schedule"]), record["objective"])
     model.load_state_dict(record["state_dict"])
     return model.eval(), {int(k): v for k, v in record["time_points"].items()}, record
