@@ -10,7 +10,7 @@ from typing import Any
 
 from .networks import ModelConfig
 
-GRASP_DRAWS = ("coupled", "uniform")
+GRASP_DRAWS = ("coupled", "selective", "uniform")
 
 
 @dataclass
@@ -57,7 +57,8 @@ class TrainConfig:
     # how L_consistency and L_detection pick the grasp x_0 they noise: "uniform" = any of the
     # target's grasps at random, independently of z (the paper's; the score network always
     # uses it); "coupled" = the grasp the noise z points to (model.losses.coupled_grasp):
-    # better merged but not at one draw (docs/model.md)
+    # better merged but not at one draw (docs/model.md); "selective" = coupled only where the
+    # mean of the target's grasps is none of them (model.losses.mean_is_grasp), else uniform
     grasp_draw: str = "uniform"
     coupling_scale: float = 0.5  # the noise's reach in coupled_grasp, in the grasps' RMS spread
     # noise draws (and grasps) per sample in L_score, L_consistency, L_detection: the heads

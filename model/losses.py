@@ -12,12 +12,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
+from core.grasp import success_pairs
 from core.schedule import NoiseSchedule
 
 from .networks import LLGD
+from .pipeline import ENCODING
 
 
 @dataclass
@@ -73,6 +76,25 @@ def coupled_grasp(z: torch.Tensor, grasps: torch.Tensor, mask: torch.Tensor, sca
     point = mean + scale * rms.sqrt().clamp(min=1e-3) * z[..., :2]
     d = (point.unsqueeze(1) - centres).pow(2).sum(-1).masked_fill(~mask, float("inf"))
     return grasps[torch.arange(len(grasps), device=grasps.device), d.argmin(1)]
+
+
+def mean_is_grasp(grasps: torch.Tensor, mask: torch.Tensor, input_size: int) -> torch.Tensor:
+    """(B,) bool: whether the mean of each row's real grasp vectors passes the success test
+    (``core.grasp``) against one of them. Where it does not (a whole bottle, a pen's barrel,
+    a hammer's head: grasps in a row too far apart), the uniform draw's minimiser, that
+    mean, is a miss; where it does, the mean overlaps several grasps and is the safest
+    answer (docs/model.md, "Why it is no better than a regression")."""
+    m = mask.unsqueeze(-1).float()
+    mean = (grasps * m).sum(1) / m.sum(1).clamp(min=1.0)
+    rows, cols = mask.nonzero(as_tuple=True)
+
+    def rects(vectors: torch.Tensor) -> np.ndarray:
+        return ENCODING.decode_rects(vectors.detach().float().cpu().numpy(), (input_size, input_size))
+
+    hit = success_pairs(rects(mean[rows]), rects(grasps[rows, cols]))
+    out = np.zeros(len(grasps), dtype=bool)
+    np.logical_or.at(out, rows.cpu().numpy(), hit)
+    return torch.from_numpy(out).to(grasps.device)
 
 
 def interval_draw(boundaries: torch.Tensor, b: int, small_fraction: float = 0.0, small_max: float = 0.0) -> torch.Tensor:
@@ -139,6 +161,9 @@ def objective_losses(
     z = torch.randn_like(x0)
     if grasp_draw == "coupled":  # x_0 follows z (see coupled_grasp); the score network keeps the uniform draw
         x0 = coupled_grasp(z, grasps, grasp_mask, coupling_scale)
+    elif grasp_draw == "selective":  # coupled only where the mean of the grasps is none of them
+        x0 = torch.where(mean_is_grasp(grasps, grasp_mask, model.cfg.input_size)[:, None], x0,
+                         coupled_grasp(z, grasps, grasp_mask, coupling_scale))
     x_hi = schedule.add_noise(x0, z, t_hi[:, None])
     f_hi = model.consistency(x_hi, t_hi, y)
     with torch.no_grad():

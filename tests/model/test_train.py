@@ -282,6 +282,29 @@ def test_coupled_grasp_is_chosen_by_the_noise_of_the_centre_alone():
     assert set(chosen[:, 0].tolist()) == set(grasps[0, :, 0].tolist())  # each grasp gets some of the noise
 
 
+def test_mean_is_grasp_tells_a_row_of_grasps_from_a_cluster():
+    from core.grasp import Grasp
+    from model.losses import mean_is_grasp
+    from model.pipeline import ENCODING
+
+    def target(*centres):  # grasps 12 px open, 4 px jaws, across a part lying along x
+        return torch.from_numpy(ENCODING.encode([Grasp(x, 64.0, 12.0, 4.0, 90.0) for x in centres], (128, 128)))
+
+    grasps = torch.zeros(3, 3, 6)
+    mask = torch.zeros(3, 3, dtype=torch.bool)
+    for row, centres in enumerate([(40.0, 60.0), (63.0, 65.0), (50.0,)]):
+        grasps[row, : len(centres)] = target(*centres)
+        mask[row, : len(centres)] = True
+    # 20 px apart their mean overlaps neither; 2 px apart it overlaps both; one grasp is its own mean
+    assert mean_is_grasp(grasps, mask, 128).tolist() == [False, True, True]
+
+
+def test_selective_grasp_draw_trains(tmp_path):
+    run = train(tiny_config(tmp_path, "grasp_draw=selective", "draws_per_condition=2", "max_steps=10")).parent
+    rows = [r for r in _log(run) if r["kind"] == "train"]
+    assert len(rows) == 2 and all(np.isfinite(r["detection"]) and np.isfinite(r["consistency"]) for r in rows)
+
+
 def test_interval_draw_puts_its_share_below_small_max():
     from model.losses import interval_draw
 
