@@ -76,3 +76,28 @@ def test_merged_prediction_of_one_draw_is_that_draw(weights):
     for a, b in zip(single, merged):
         assert abs(a.x - b.x) < 1e-6 and abs(a.y - b.y) < 1e-6 and abs(a.angle - b.angle) < 1e-6
     assert len(predictor.predict_merged(samples, 3, seed=5, hypotheses=16)) == len(samples)
+
+
+def test_paired_bootstrap_of_checkpoints():
+    import numpy as np
+
+    from model.compare import paired_bootstrap, seed_h
+
+    rng = np.random.default_rng(0)
+    a = {split: rng.random((2, 200)) < 0.5 for split in ("test_seen", "test_unseen")}
+    better = {split: v | (rng.random(v.shape) < 0.3) for split, v in a.items()}  # a's successes and more
+    assert np.all(paired_bootstrap(a, a, resamples=50) == 0.0)  # the same scenes for both: no difference at all
+    diffs = paired_bootstrap(better, a, resamples=200)
+    assert np.all(diffs > 0) and abs(diffs.mean() - (seed_h(better).mean() - seed_h(a).mean())) < 0.03
+    seen, unseen = a["test_seen"][1].mean(), a["test_unseen"][1].mean()
+    assert seed_h(a)[1] == pytest.approx(2 * seen * unseen / (seen + unseen))
+
+
+def test_compare_cli(weights, capsys):
+    from model.compare import main as compare
+
+    compare([str(weights["consistency"]), str(weights["consistency"]), "--seeds", "2", "--samples", "12"])
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3 and "H by seed" in lines[0] and "H +0.0000" in lines[2]
+    with pytest.raises(ValueError, match="regression"):
+        compare([str(weights["regression"]), "--seeds", "1", "--samples", "4"])
