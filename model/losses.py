@@ -142,10 +142,14 @@ def objective_losses(
         losses["detection"] = (model.regression(y) - uniform_grasp(grasps, grasp_mask)).pow(2).sum(-1).mean()
         return losses
 
+    # the selective draw keeps the uniform one where the mean of the target's grasps is one of them
+    uniform_rows = mean_is_grasp(grasps, grasp_mask, model.cfg.input_size) if grasp_draw == "selective" else None
     if draws > 1:
         # K noise draws per condition: the encoder's pass (most of a step's cost) serves
         # K (x_t, x_0) pairs, each with its own grasp, so that the MLPs see how x_T matters.
         y, grasps, grasp_mask = (v.repeat_interleave(draws, 0) for v in (y, grasps, grasp_mask))
+        if uniform_rows is not None:
+            uniform_rows = uniform_rows.repeat_interleave(draws, 0)
     x0 = uniform_grasp(grasps, grasp_mask)  # one ground-truth grasp per draw, where a target has several
     b = x0.shape[0]
     # L_score: t ~ U[eps, T], x_t ~ p(x_t | x_0); with λ = 1 - α_t it is ‖ε̂ - z‖².
@@ -162,8 +166,7 @@ def objective_losses(
     if grasp_draw == "coupled":  # x_0 follows z (see coupled_grasp); the score network keeps the uniform draw
         x0 = coupled_grasp(z, grasps, grasp_mask, coupling_scale)
     elif grasp_draw == "selective":  # coupled only where the mean of the grasps is none of them
-        x0 = torch.where(mean_is_grasp(grasps, grasp_mask, model.cfg.input_size)[:, None], x0,
-                         coupled_grasp(z, grasps, grasp_mask, coupling_scale))
+        x0 = torch.where(uniform_rows[:, None], x0, coupled_grasp(z, grasps, grasp_mask, coupling_scale))
     x_hi = schedule.add_noise(x0, z, t_hi[:, None])
     f_hi = model.consistency(x_hi, t_hi, y)
     with torch.no_grad():
