@@ -16,11 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.grasp import is_success
 from core.metrics import harmonic_mean
 
 from .data.synthetic import SyntheticDataset
-from .evaluate import SPLITS
+from .evaluate import SPLITS, _successes
 from .predict import Predictor
 from .text import TextFeatures
 from .train import load_weights
@@ -35,8 +34,7 @@ def per_scene_success(checkpoint: str, scenes: dict[str, list], steps: int, seed
     out = {}
     for split, present in scenes.items():
         condition = predictor.condition(present)
-        out[split] = np.array([[is_success(p, s.grasps) for p, s in zip(predictor.predict(present, "consistency", steps, seed, condition=condition), present)]
-                               for seed in range(seeds)])
+        out[split] = np.array([_successes(predictor, present, "consistency", steps, seed, condition) for seed in range(seeds)])
     return out
 
 
