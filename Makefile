@@ -17,6 +17,7 @@ RUN_DIR ?= runs/default
 REGRESSION_DIR ?= models/regression
 BUNDLE_DIR ?= bundles/default
 TRAIN_ARGS ?=
+REFIT_ARGS ?=
 
 .PHONY: help install test sheet bench bench-data bench-http lock clean model evaluate bundle serve
 .PHONY: browser
@@ -33,7 +34,7 @@ help:
 	@echo "make bench-data  time the synthetic generator (10,000 samples at 224 px on 2 processes)"
 	@echo "make bench-http  p50/p90/p99 over HTTP for a 640x480 JPEG at 1, 3 and 10 steps, with the server's stage times"
 	@echo "make soak        5 minutes of steady load on one service: p99 and RSS per window, flat or not (SOAK_ARGS=--minutes 1)"
-	@echo "make model       train the default model from scratch on 2 CPU cores (<= 90 min) into $(RUN_DIR)"
+	@echo "make model       train the default model from scratch on 2 CPU cores into $(RUN_DIR), then refit its heads into $(RUN_DIR)/refit"
 	@echo "make evaluate    evaluate $(MODEL_DIR)/model.pt on the fixed test splits into EVAL_JSON=$(EVAL_JSON)"
 	@echo "make bundle      export $(MODEL_DIR)/model.pt as an ONNX model bundle into BUNDLE_DIR=$(BUNDLE_DIR): int8 where it holds here, else float32 ($(BUNDLE_DIR)-float32, -int8)"
 	@echo "make lock        re-lock the runtime (serve) dependencies into requirements/serve.lock"
@@ -68,8 +69,11 @@ sheet: install
 bench-data: install
 	$(PY) bench/synthetic_speed.py --count 10000 --image-size 224 --workers 2
 
+# stage 1 trains everything jointly into RUN_DIR; stage 2 (model.refit) trains the heads on
+# the frozen encoder's conditions into RUN_DIR/refit, whose model.pt is the result
 model: install
 	$(PY) -m model.train --set run_dir=$(RUN_DIR) $(TRAIN_ARGS)
+	$(PY) -m model.refit --set checkpoint=$(RUN_DIR)/model.pt --set run_dir=$(RUN_DIR)/refit $(REFIT_ARGS)
 
 evaluate: install
 	$(PY) -m model.evaluate --checkpoint $(MODEL_DIR)/model.pt --json $(EVAL_JSON) \

@@ -101,6 +101,32 @@ class TrainConfig:
         return self
 
 
+@dataclass
+class RefitConfig:
+    """Stage 2 (``python -m model.refit``): the heads trained on, from a trained model.pt, on
+    the conditions y of its frozen encoder, computed once. Everything else (the schedule,
+    draws per condition, λ(t), the EMA decays, the training set) is the checkpoint's own."""
+
+    checkpoint: str = "runs/default/model.pt"
+    run_dir: str = "runs/default/refit"
+    steps: int = 20_000
+    batch_size: int = 256  # conditions a step, each with the checkpoint's draws_per_condition noise draws
+    lr: float = 3e-4
+    min_lr: float = 1e-5
+    warmup_steps: int = 200
+    grasp_draw: str = "selective"  # see TrainConfig.grasp_draw
+    eval_every_steps: int = 5000
+    checkpoint_every_minutes: float = 5.0
+    log_every: int = 100
+    seed: int = 0
+    threads: int = 0  # 0: torch's default
+
+    def checked(self) -> "RefitConfig":
+        if self.grasp_draw not in GRASP_DRAWS:
+            raise ValueError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
+        return self
+
+
 def _coerce(value: str, current: Any) -> Any:
     if isinstance(current, bool):
         if value.lower() in ("1", "true", "yes"):
@@ -113,7 +139,7 @@ def _coerce(value: str, current: Any) -> Any:
     return type(current)(value) if current is not None else value
 
 
-def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
+def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
     """``key=value`` pairs; ``model.key=value`` reaches the network's config."""
     for item in overrides:
         if "=" not in item:

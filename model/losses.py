@@ -122,7 +122,6 @@ def objective_losses(
     small_t: tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, torch.Tensor]:
     """All losses of one batch, unweighted; targets of absent prompts only train presence."""
-    schedule: NoiseSchedule = model.schedule
     y, presence_logit, ground_logits = model.encoder(batch.image, batch.text, batch.text_mask)
     y, presence_logit, ground_logits = y.float(), presence_logit.float(), ground_logits.float()
     losses = {"presence": F.binary_cross_entropy_with_logits(presence_logit, batch.present.float())}
@@ -138,12 +137,37 @@ def objective_losses(
     else:  # the ablation: the attention readout stays, unsupervised
         losses["grounding"] = ground_logits.sum() * 0.0
 
+    return losses | head_losses(model, target_model, y, grasps, grasp_mask, boundaries, detection_weighting,
+                                detection_weight_cap, grasp_draw, coupling_scale, draws, small_t)
+
+
+def head_losses(
+    model: LLGD,
+    target_model: LLGD | None,
+    y: torch.Tensor,
+    grasps: torch.Tensor,
+    grasp_mask: torch.Tensor,
+    boundaries: torch.Tensor,
+    detection_weighting: bool = True,
+    detection_weight_cap: float = 4.0,
+    grasp_draw: str = "uniform",
+    coupling_scale: float = 0.5,
+    draws: int = 1,
+    small_t: tuple[float, float] = (0.0, 0.0),
+    uniform_rows: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """The losses of the heads on conditions ``y`` (B, D) of present targets: L_score,
+    L_consistency and L_detection (or the regression's L2). ``uniform_rows`` (B,) is
+    ``mean_is_grasp`` of the rows where the caller has it already (model.refit)."""
+    schedule: NoiseSchedule = model.schedule
+    losses: dict[str, torch.Tensor] = {}
     if model.objective == "regression":
         losses["detection"] = (model.regression(y) - uniform_grasp(grasps, grasp_mask)).pow(2).sum(-1).mean()
         return losses
 
     # the selective draw keeps the uniform one where the mean of the target's grasps is one of them
-    uniform_rows = mean_is_grasp(grasps, grasp_mask, model.cfg.input_size) if grasp_draw == "selective" else None
+    if grasp_draw == "selective" and uniform_rows is None:
+        uniform_rows = mean_is_grasp(grasps, grasp_mask, model.cfg.input_size)
     if draws > 1:
         # K noise draws per condition: the encoder's pass (most of a step's cost) serves
         # K (x_t, x_0) pairs, each with its own grasp, so that the MLPs see how x_T matters.

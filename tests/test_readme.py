@@ -370,13 +370,14 @@ def test_the_client_installs_alone_and_its_cli_runs(client_env_job, service, sce
 @pytest.mark.slow
 def test_make_model_trains(tmp_path):
     """`make model RUN_DIR=... TRAIN_ARGS=...` as the README gives it, with a tiny model for
-    4 steps appended (the same recipe trains the default model for 70 minutes)."""
+    4 steps appended and a 4-step refit (the same recipe trains the default model)."""
     words = shlex.split(TRAIN_VIT)
     assert words[:2] == ["make", "model"] and "make model" in EXERCISED
     args = dict(w.split("=", 1) for w in words[2:])
     run = tmp_path / "run"
     tiny = " ".join(f"--set {item}" for item in TINY + [f"cache_dir={tmp_path / 'cache'}"])
-    argv = [*MAKE, "model", f"RUN_DIR={run}", f"TRAIN_ARGS={args['TRAIN_ARGS']} {tiny}"]
+    refit = "--set steps=4 --set batch_size=8 --set log_every=2 --set eval_every_steps=1000"
+    argv = [*MAKE, "model", f"RUN_DIR={run}", f"TRAIN_ARGS={args['TRAIN_ARGS']} {tiny}", f"REFIT_ARGS={refit}"]
     proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     config = json.loads((run / "config.json").read_text())
@@ -385,6 +386,11 @@ def test_make_model_trains(tmp_path):
              if json.loads(line)["kind"] == "train"]
     assert steps[-1] == 4
     assert (run / "model.pt").stat().st_size > 0
+    # stage 2: the heads refit on the frozen encoder, into RUN_DIR/refit (what the default model is)
+    from model.train import read_record
+
+    refit_record = read_record(run / "refit" / "model.pt")
+    assert refit_record["refit"]["steps"] == 4 and refit_record["refit"]["checkpoint"] == str(run / "model.pt")
 
 
 @pytest.mark.slow

@@ -332,3 +332,34 @@ def test_grasp_draw_is_checked(tmp_path):
         tiny_config(tmp_path, "grasp_draw=nearest").checked()
     assert tiny_config(tmp_path, "grasp_draw=coupled").checked().grasp_draw == "coupled"
     assert TrainConfig().grasp_draw == "uniform"  # the paper's draw is the default
+
+
+def test_refit_trains_the_heads_on_frozen_conditions(trained, tmp_path):
+    """Stage 2 (model.refit): the encoder stays as it was, the heads move and their losses
+    fall, the conditions are computed once and reused on resume, and the weights load."""
+    from model.config import RefitConfig
+    from model.refit import CONDITIONS, refit
+
+    def config(steps: int) -> RefitConfig:
+        return apply_overrides(RefitConfig(), [f"checkpoint={trained / WEIGHTS}", f"run_dir={tmp_path / 'refit'}",
+                                               f"steps={steps}", "batch_size=32", "warmup_steps=2", "log_every=5",
+                                               "eval_every_steps=1000", "lr=3e-3"]).checked()
+
+    refit(config(40))
+    run = tmp_path / "refit"
+    before, _, _ = load_weights(trained / WEIGHTS)
+    after, time_points, record = load_weights(run / WEIGHTS)
+    encoder = lambda m: m.encoder.state_dict()
+    assert all(torch.equal(v, encoder(after)[k]) for k, v in encoder(before).items())
+    assert not torch.equal(before.consistency.F.head[-1].weight, after.consistency.F.head[-1].weight)
+    assert record["refit"]["steps"] == 40 and record["refit"]["grasp_draw"] == "selective"
+    assert record["steps"] == 60 and set(time_points) == {1, 2, 3}
+    rows = [r for r in _log(run) if r["kind"] == "train"]
+    assert len(rows) == 8 and rows[-1]["detection"] < rows[0]["detection"]
+    assert any(r["kind"] == "val" and r.get("tuned") for r in _log(run))
+
+    made = (run / CONDITIONS).stat().st_mtime_ns
+    refit(config(50), resume=True)
+    assert (run / CONDITIONS).stat().st_mtime_ns == made
+    assert [r["step"] for r in _log(run) if r["kind"] == "train"][-2:] == [45, 50]
+    assert load_weights(run / WEIGHTS)[2]["refit"]["steps"] == 50
