@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parity-samples", type=int, default=200, help="test samples of the float32 parity check")
     parser.add_argument("--int8-samples", type=int, default=1800, help="test samples int8 is measured on against float32")
     parser.add_argument("--quantize", choices=["int8"], help="also quantize to int8 and serve it at --out if it holds here (else float32); float32 at <out>-float32")
-    parser.add_argument("--version", default="0.2.0", help="the model's version in the manifest")
+    parser.add_argument("--version", default="0.3.0", help="the model's version in the manifest")
     args = parser.parse_args(argv)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
 

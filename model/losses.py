@@ -114,14 +114,10 @@ def objective_losses(
     batch: Batch,
     boundaries: torch.Tensor,
     grounding_sigma: float,
-    detection_weighting: bool = True,
-    detection_weight_cap: float = 4.0,
-    grasp_draw: str = "uniform",
-    coupling_scale: float = 0.5,
-    draws: int = 1,
-    small_t: tuple[float, float] = (0.0, 0.0),
+    **head_options,
 ) -> dict[str, torch.Tensor]:
-    """All losses of one batch, unweighted; targets of absent prompts only train presence."""
+    """All losses of one batch, unweighted; targets of absent prompts only train presence.
+    ``head_options`` are ``head_losses``' keyword arguments (the draw, λ(t), draws, small t)."""
     y, presence_logit, ground_logits = model.encoder(batch.image, batch.text, batch.text_mask)
     y, presence_logit, ground_logits = y.float(), presence_logit.float(), ground_logits.float()
     losses = {"presence": F.binary_cross_entropy_with_logits(presence_logit, batch.present.float())}
@@ -137,8 +133,7 @@ def objective_losses(
     else:  # the ablation: the attention readout stays, unsupervised
         losses["grounding"] = ground_logits.sum() * 0.0
 
-    return losses | head_losses(model, target_model, y, grasps, grasp_mask, boundaries, detection_weighting,
-                                detection_weight_cap, grasp_draw, coupling_scale, draws, small_t)
+    return losses | head_losses(model, target_model, y, grasps, grasp_mask, boundaries, **head_options)
 
 
 def head_losses(

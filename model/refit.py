@@ -41,7 +41,8 @@ from .losses import head_losses, mean_is_grasp
 from .networks import LLGD
 from .predict import Predictor
 from .text import TextFeatures
-from .train import draw_probabilities, ema_update, load_weights, lr_at, make_batch, save_weights, tune_time_points, validate
+from .train import (draw_probabilities, ema_update, head_options, load_weights, lr_at, make_batch, save_weights,
+                    tune_time_points, validate)
 
 CONDITIONS = "conditions.npz"
 CHECKPOINT = "checkpoint.pt"
@@ -156,9 +157,8 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(rcfg, step, step / rcfg.steps)
         idx = torch.from_numpy(rng.choice(len(rows), rcfg.batch_size, p=draw_p))
-        losses = head_losses(model, target, y_all[idx], grasps_all[idx], masks_all[idx], boundaries, cfg.detection_weighting,
-                             cfg.detection_weight_cap, rcfg.grasp_draw, cfg.coupling_scale, cfg.draws_per_condition,
-                             (cfg.small_t_fraction, cfg.small_t_max), uniform_all[idx])
+        losses = head_losses(model, target, y_all[idx], grasps_all[idx], masks_all[idx], boundaries,
+                             uniform_rows=uniform_all[idx], **head_options(cfg, rcfg.grasp_draw))
         loss = sum(losses.values())
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: v.item() for k, v in losses.items()})}")

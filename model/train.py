@@ -71,9 +71,15 @@ class Objective(nn.Module):
     def forward(self, batch: Batch, target: LLGD | None) -> dict[str, torch.Tensor]:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16 and batch.image.device.type == "cpu"):
             return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma,
-                                   self.cfg.detection_weighting, self.cfg.detection_weight_cap,
-                                   self.cfg.grasp_draw, self.cfg.coupling_scale, self.cfg.draws_per_condition,
-                                   (self.cfg.small_t_fraction, self.cfg.small_t_max))
+                                   **head_options(self.cfg, self.cfg.grasp_draw))
+
+
+def head_options(cfg: TrainConfig, grasp_draw: str) -> dict[str, Any]:
+    """``model.losses.head_losses``' options from a run's config (the trainer's, and the refit's
+    with its own grasp draw)."""
+    return {"detection_weighting": cfg.detection_weighting, "detection_weight_cap": cfg.detection_weight_cap,
+            "grasp_draw": grasp_draw, "coupling_scale": cfg.coupling_scale, "draws": cfg.draws_per_condition,
+            "small_t": (cfg.small_t_fraction, cfg.small_t_max)}
 
 
 def total_loss(losses: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tensor:

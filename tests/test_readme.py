@@ -267,8 +267,11 @@ def service(bundle):
     assert "make serve BUNDLE_DIR=bundles/mine" in EXERCISED
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("LLGD_")} | {"LLGD_PORT": str(port)}
+    # The float32 bundle, which the README's answers are from: `make bundle` serves int8 only
+    # where int8 holds on the machine, and int8 answers differ (another angle on the ball).
     # -o on the manifest: the bundle is fresh, and a model retrained meanwhile must not re-export it here.
-    argv = [*MAKE, "-o", f"{bundle}/manifest.json", "serve", f"BUNDLE_DIR={bundle}"]
+    float32 = bundle.with_name(bundle.name + "-float32")
+    argv = [*MAKE, "-o", f"{float32}/manifest.json", "serve", f"BUNDLE_DIR={float32}"]
     proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     url = f"http://127.0.0.1:{port}"
@@ -321,15 +324,10 @@ def test_the_api_commands(bundle, service, scene_dir):
     assert set(answer["timing_ms"]) == set(shown["timing_ms"])
     for key in ("found", "image", "prompt", "truncated", "steps", "sampler", "seed"):
         assert answer[key] == shown[key], key
-    # The README shows one machine's bundle: int8 where it holds there, else float32 (the
-    # version's "-int8" says which); this machine's `make bundle` may have chosen the other.
-    int8 = "int8" in json.loads((bundle / "manifest.json").read_text())["parity"]
-    version = shown["model"]["version"].removesuffix("-int8") + ("-int8" if int8 else "")
-    assert answer["model"] == shown["model"] | {"version": version}
+    assert answer["model"] == shown["model"]  # the float32 bundle's version (the `service` fixture)
     assert len(answer["grasps"]) == 3  # the README shows one of them
-    # The README's numbers are the default model's real answer: same seed, same grasps, up
-    # to how the bundle's kernels round on this CPU (int8 on a Xeon with VNNI and float32 on
-    # an AVX2-only EPYC, where the README's were measured, were 0.4 px and 0.4° apart).
+    # The README's numbers are the default model's real answer from its float32 bundle: same
+    # seed, same grasps, up to how the float32 kernels round on this CPU.
     assert answer["presence"] == pytest.approx(shown["presence"], abs=0.01)
     best, printed = answer["grasps"][0], shown["grasps"][0]
     for key, tolerance in (("x", 1.0), ("y", 1.0), ("width", 1.0), ("height", 1.0), ("angle", 1.0), ("score", 0.01)):
