@@ -61,7 +61,7 @@ def _export(args, parser, log) -> int:
     training = {k: record.get(k) for k in ("steps", "train_minutes", "hardware")} | {
         "data": "synthetic-v1 (model/data/synthetic)", "checkpoint_sha256": sha256_of(Path(args.checkpoint)),
     }
-    if "refit" in record:  # stage 2 (model.refit): the heads trained on on the frozen encoder
+    if "refit" in record:  # stage 2 (model.refit): the heads trained further on the frozen encoder
         training |= {"refit_steps": record["refit"]["steps"], "refit_minutes": record["refit"]["minutes"]}
     evaluation = {}
     if args.evaluation:  # the headline numbers of model.evaluate's JSON

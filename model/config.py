@@ -103,7 +103,7 @@ class TrainConfig:
 
 @dataclass
 class RefitConfig:
-    """Stage 2 (``python -m model.refit``): the heads trained on, from a trained model.pt, on
+    """Stage 2 (``python -m model.refit``): the heads of a trained model.pt trained further on
     the conditions y of its frozen encoder, computed once. Everything else (the schedule,
     draws per condition, λ(t), the EMA decays, the training set) is the checkpoint's own."""
 
