@@ -105,10 +105,10 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     model, _, record = load_weights(rcfg.checkpoint)
     cfg = TrainConfig.from_dict(record["train_config"])
     digest = file_digest(rcfg.checkpoint)
-    folder = Path(cfg.cache_dir) / trainset.folder_name("train", cfg.train_seed, cfg.train_samples, cfg.model.input_size)
     text = TextFeatures()
-    trainset.build(Path(cfg.cache_dir), "train", cfg.train_seed, cfg.train_samples, cfg.model.input_size, cfg.data_workers, text, log)
-    data = trainset.load(folder)
+    # the stage-1 run's packed set (built again from its seed if this machine lacks it)
+    data = trainset.load(trainset.build(Path(cfg.cache_dir), "train", cfg.train_seed, cfg.train_samples,
+                                        cfg.model.input_size, cfg.data_workers, text, log))
     rows = np.flatnonzero(data.present & (data.counts > 0))
     y_all, uniform_all = load_conditions(run, digest, model, data, rows, cfg.model.input_size, log)
     log(f"refit: {len(rows)} frozen conditions of {rcfg.checkpoint} ({record.get('steps', '?')} steps), "
