@@ -1,5 +1,5 @@
-"""Stage 2 of training: the heads (s_φ and F_θ, or the regression's MLP) trained on from a
-trained ``model.pt`` with its condition encoder frozen.
+"""Stage 2 of training: the heads (s_φ and F_θ, or the regression's MLP) of a trained
+``model.pt`` trained further with its condition encoder frozen.
 
     python -m model.refit --set checkpoint=runs/default/model.pt --set run_dir=runs/default/refit
     python -m model.refit --set checkpoint=... --set run_dir=... --resume   # go on from the last checkpoint
@@ -8,7 +8,8 @@ Why: a step of joint training spends nearly all its time in the image encoder an
 and the heads see only batch_size conditions a step. Where the encoder is frozen and the
 training set is fixed (the packed set has no augmentation), the condition y of every
 training sample is computed once, and the heads then train on hundreds of conditions a
-step at a few milliseconds a step: tens of millions of (x_T, x_0) pairs in minutes, which
+step (256 × 8 draws at 6–7 steps a second on 2 cores): tens of millions of (x_T, x_0)
+pairs in under an hour, which
 is what teaches F_θ to send different noise to different grasps (the selective draw,
 docs/model.md). Same losses as ``model.train`` (``model.losses.head_losses``: L_score,
 L_consistency against the EMA target θ⁻, L_detection), same EMA, schedule and λ(t); the
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import hashlib
 import json
 import os
 import sys
@@ -34,6 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from core.manifest import sha256_of
+
 from . import trainset
 from .config import RefitConfig, TrainConfig, apply_overrides
 from .data.synthetic import SyntheticDataset
@@ -41,16 +43,10 @@ from .losses import head_losses, mean_is_grasp
 from .networks import LLGD
 from .predict import Predictor
 from .text import TextFeatures
-from .train import (draw_probabilities, ema_update, head_options, load_weights, lr_at, make_batch, save_weights,
-                    tune_time_points, validate)
+from .train import (CHECKPOINT, WEIGHTS, draw_probabilities, ema_update, head_options, load_weights, lr_at, make_batch,
+                    save_weights, tune_time_points, validate)
 
 CONDITIONS = "conditions.npz"
-CHECKPOINT = "checkpoint.pt"
-WEIGHTS = "model.pt"
-
-
-def file_digest(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 @torch.inference_mode()
@@ -73,7 +69,7 @@ def frozen_conditions(model: LLGD, data: trainset.PackedSet, rows: np.ndarray, i
 
 def load_conditions(run: Path, digest: str, model: LLGD, data: trainset.PackedSet, rows: np.ndarray, input_size: int, log=print):
     """The frozen conditions, from ``run_dir/conditions.npz`` when it was made from this
-    checkpoint, else computed (about 10 minutes for 160,000 samples on 2 cores) and kept."""
+    checkpoint, else computed (16 minutes for 143,926 samples on 2 cores) and kept."""
     path = run / CONDITIONS
     if path.exists():
         saved = np.load(path)
@@ -88,9 +84,9 @@ def load_conditions(run: Path, digest: str, model: LLGD, data: trainset.PackedSe
     return y, uniform
 
 
-def head_parameters(model: LLGD) -> list[nn.Parameter]:
-    heads = [model.score, model.consistency] if model.objective == "consistency" else [model.regression]
-    return [p for h in heads for p in h.parameters()]
+def heads(model: LLGD) -> nn.ModuleList:
+    """What the refit trains: s_φ and F_θ, or the regression's head."""
+    return nn.ModuleList([model.score, model.consistency] if model.objective == "consistency" else [model.regression])
 
 
 def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
@@ -104,7 +100,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
 
     model, _, record = load_weights(rcfg.checkpoint)
     cfg = TrainConfig.from_dict(record["train_config"])
-    digest = file_digest(rcfg.checkpoint)
+    digest = sha256_of(Path(rcfg.checkpoint))
     text = TextFeatures()
     # the stage-1 run's packed set (built again from its seed if this machine lacks it)
     data = trainset.load(trainset.build(Path(cfg.cache_dir), "train", cfg.train_seed, cfg.train_samples,
@@ -121,9 +117,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     val_samples = list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed))
 
     model.requires_grad_(False)
-    params = head_parameters(model)
-    for p in params:
-        p.requires_grad_(True)
+    params = list(heads(model).requires_grad_(True).parameters())
     ema = copy.deepcopy(model).eval().requires_grad_(False)
     target = copy.deepcopy(model).eval().requires_grad_(False)
     optimizer = torch.optim.AdamW(params, lr=rcfg.lr, weight_decay=cfg.weight_decay)
@@ -166,8 +160,9 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         optimizer.step()
-        ema_update(ema, model, cfg.ema_decay, step)
-        ema_update(target, model, cfg.target_ema_decay)
+        # only the heads move: the frozen encoder's copies stay equal without being averaged
+        ema_update(heads(ema), heads(model), cfg.ema_decay, step)
+        ema_update(heads(target), heads(model), cfg.target_ema_decay)
         step += 1
         bar.update(1)
         for k, v in losses.items():
