@@ -90,20 +90,48 @@ def split_names(version: str) -> tuple[str, ...]:
     return tuple(_SPLITS[_check_version(version)])
 
 
+ALL = "all"  # every annotated key that is in no test list (``data.train=all``)
+
+
+def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> dict[str, int]:
+    """Key -> position of one split's list: the shipped list, or with ``splits_dir`` a list
+    of one's own (``<split>.txt``, else the shipped file's name, one key a line). Readers keep
+    this order, so a list written in a generator's index order is read back in it."""
+    return dict(_split_order(_check_version(version), split, str(splits_dir) if splits_dir else None))
+
+
 @functools.lru_cache(maxsize=None)
-def load_split_keys(version: str, split: str) -> frozenset[str]:
-    """The keys (``<hash>_<obj>``) of one split, read from the shipped lists."""
-    names = _SPLITS[_check_version(version)]
-    if split not in names:
+def _split_order(version: str, split: str, splits_dir: str | None) -> tuple[tuple[str, int], ...]:
+    names = _SPLITS[version]
+    filename, want_test = names.get(split, (f"{split}.txt", None))
+    if splits_dir is not None:
+        own = Path(splits_dir) / f"{split}.txt"
+        path = own if own.exists() else Path(splits_dir) / filename
+        if not path.exists():
+            raise FileNotFoundError(f"split {split!r}: no {own.name} (nor {filename}) in data.splits_dir {splits_dir}")
+    elif split in names:
+        path = SPLITS_DIR / version / filename
+    else:
         raise ValueError(
-            f"unknown split {split!r} for {version}; valid splits: {', '.join(names)}"
+            f"unknown split {split!r} for {version}; valid splits: {', '.join(names)}, {ALL} "
+            "(or a list of your own in data.splits_dir)"
         )
-    filename, want_test = names[split]
-    text = (SPLITS_DIR / version / filename).read_text()
-    keys = (line.strip() for line in text.splitlines())
-    return frozenset(
-        k for k in keys if k and (want_test is None or v1_is_test_key(k) == want_test)
-    )
+    order: dict[str, int] = {}
+    for line in path.read_text().splitlines():
+        k = line.strip()
+        if k and k not in order and (want_test is None or v1_is_test_key(k) == want_test):
+            order[k] = len(order)
+    return tuple(order.items())
+
+
+def load_split_keys(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> frozenset[str]:
+    """The keys (``<hash>_<obj>``) of one split (see :func:`split_order`)."""
+    return frozenset(split_order(version, split, splits_dir))
+
+
+def test_keys(version: str, splits_dir: str | os.PathLike[str] | None = None) -> frozenset[str]:
+    """Every key of the release's test lists: what ``split="all"`` leaves out."""
+    return frozenset().union(*(load_split_keys(version, s, splits_dir) for s in _SPLITS[version] if s.startswith("test")))
 
 
 def _check_version(version: str) -> str:
@@ -181,7 +209,9 @@ def _alternatives(names: Sequence[str]) -> str:
 
 _LAYOUTS = {
     V1: _Layout(V1, ("grasp_label_positive",), ("prompt", "scene_description"), ("mask",)),
-    V2: _Layout(V2, ("positive_grasp", "grasp_label"), ("grasp_instructions",), ("mask", "part_mask")),
+    # ``grasp_label_positive/`` is the name in the Grasp-Anything++ download as released;
+    # ``positive_grasp/`` is LGD's loader's and ``grasp_label/`` an older release's.
+    V2: _Layout(V2, ("grasp_label_positive", "positive_grasp", "grasp_label"), ("grasp_instructions",), ("part_mask", "mask")),
 }
 
 
@@ -254,6 +284,7 @@ class GraspAnythingDataset:
         annotations_root: str | os.PathLike[str] | None = None,
         version: str | None = None,
         on_missing: str = "error",
+        splits_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         if on_missing not in ("error", "skip"):
             raise ValueError(f"on_missing must be 'error' or 'skip', got {on_missing!r}")
@@ -262,25 +293,42 @@ class GraspAnythingDataset:
         layout, folders = self._detect(version)
         self.version = layout.version
         self.split = split
-        split_keys = load_split_keys(self.version, split)  # ValueError listing valid splits
-        self._items = self._index(layout, folders, split_keys, on_missing)
+        if split == ALL:
+            order, excluded = None, test_keys(self.version, splits_dir)
+        else:  # ValueError listing the valid splits
+            order, excluded = split_order(self.version, split, splits_dir), frozenset()
+        self.left_out: dict[str, int] = {}  # why label files of the split were skipped: count
+        self._items = self._index(layout, folders, order, excluded, on_missing)
 
     # -- construction
 
-    def _detect(self, version: str | None) -> tuple[_Layout, dict[str, str | None]]:
-        """The layout present (and its chosen folder names), or an error naming all tried."""
+    def _detect(self, version: str | None) -> tuple[_Layout, dict[str, Path | None]]:
+        """The layout present (and its chosen folders), or an error naming all tried.
+
+        Labels and instructions come from ``annotations_root`` only: the images root is
+        usually the base Grasp-Anything release, whose own ``grasp_label_positive/`` holds
+        whole-object labels. The images root supplies ``image/``, and LGD's ``prompt/`` and
+        ``mask/`` only where the annotations root lacks them."""
         candidates = [_LAYOUTS[_check_version(version)]] if version else list(_LAYOUTS.values())
         ann_dirs = _subdirs(self.annotations_root)
         root_dirs = _subdirs(self.root) if self.annotations_root != self.root else ann_dirs
+
+        def find(names: Sequence[str], beside_images: str | None) -> Path | None:
+            name = _first(names, ann_dirs)
+            if name is not None:
+                return self.annotations_root / name
+            return self.root / beside_images if beside_images in names and beside_images in root_dirs else None
+
         matches, tried = [], []
         for lay in candidates:
             folders = {
-                "labels": _first(lay.labels, ann_dirs),
-                "text": _first(lay.text, ann_dirs),
-                "masks": _first(lay.masks, ann_dirs),
+                "labels": find(lay.labels, None),
+                "text": find(lay.text, "prompt"),
+                "masks": find(lay.masks, "mask"),
             }
             lacking = [] if "image" in root_dirs else ["image/"]
-            lacking += [_alternatives(n) for n in (lay.labels, lay.text) if _first(n, ann_dirs) is None]
+            lacking += [_alternatives(lay.labels)] if folders["labels"] is None else []
+            lacking += [_alternatives(lay.text)] if folders["text"] is None else []
             if lacking:
                 tried.append(f"  - {lay.describe()}; missing {', '.join(lacking)}\n")
             else:
@@ -304,11 +352,10 @@ class GraspAnythingDataset:
         )
 
     def _index(
-        self, layout: _Layout, folders: dict[str, str | None], split_keys: frozenset[str], on_missing: str
+        self, layout: _Layout, folders: dict[str, Path | None], order: dict[str, int] | None,
+        excluded: frozenset[str], on_missing: str,
     ) -> list[_Item]:
-        ann = self.annotations_root
-        label_dir, text_dir = ann / folders["labels"], ann / folders["text"]
-        mask_dir = ann / folders["masks"] if folders["masks"] else None
+        label_dir, text_dir, mask_dir = folders["labels"], folders["text"], folders["masks"]
         # One listing per folder; membership tests on sets replace per-file stat calls.
         label_names = sorted(n for n in _listdir(label_dir) if n.endswith(".pt"))
         images = set(_listdir(self.root / "image"))
@@ -326,7 +373,7 @@ class GraspAnythingDataset:
                 continue  # not <hash>_<obj>[_<part>]: cannot be in any split
             image_id, object_id, part = parsed
             key = f"{image_id}_{object_id}"
-            if key not in split_keys:
+            if (key not in order) if order is not None else (key in excluded):
                 continue
             image = _first([image_id + s for s in IMAGE_SUFFIXES], images)
             text = (image_id if layout.version == V1 else stem) + ".pkl"
@@ -337,8 +384,9 @@ class GraspAnythingDataset:
             if image is None or text not in texts:
                 n_lacking += 1
                 continue
-            mask_names = [f"{stem}.npy", f"{key}.npy"] if layout.version == V2 else [f"{key}.npy"]
-            mask = _first(mask_names, masks)
+            # a Grasp-Anything++ part mask matches its full stem only: the base release's
+            # ``<hash>_<obj>.npy`` beside it is the whole object's
+            mask = _first([f"{stem}.npy"], masks)
             items.append(
                 _Item(
                     key=key,
@@ -356,7 +404,7 @@ class GraspAnythingDataset:
         if selected == 0:
             examples = ", ".join(label_names[:_MAX_LISTED]) or "none"
             raise DatasetLayoutError(
-                f"split {self.split!r} of {layout.version} ({len(split_keys)} keys) selects none of "
+                f"split {self.split!r} of {layout.version} ({len(order) if order is not None else 'all'} keys) selects none of "
                 f"the {len(label_names)} label files in {label_dir} (e.g. {examples}); "
                 "check the split name, the version and that these are the dataset's files"
             )
@@ -372,9 +420,12 @@ class GraspAnythingDataset:
             )
             if on_missing == "error":
                 raise DatasetLayoutError(message + "; pass on_missing='skip' to skip them")
+            self.left_out = {f"no {kind} file": len(paths) for kind, paths in missing.items() if paths}
             warnings.warn(message + "; skipping them", stacklevel=3)
             if not items:
                 raise DatasetLayoutError(message + "; no sample is left")
+        if order is not None:  # the split list's order (stable: parts of one key by name)
+            items.sort(key=lambda it: order[it.key])
         return items
 
     # -- access

@@ -309,10 +309,86 @@ def test_v2_positive_grasp_and_mask(tmp_path):
 
 def test_v2_grasp_label_part_mask_separate_annotations_resized_mask(tmp_path):
     root, ann = tmp_path / "images", tmp_path / "ann"
-    # Masks named <hash>_<obj>.npy at half resolution: resized (nearest) to the image.
-    instructions = build_v2(root, ann, "grasp_label", "part_mask", mask_by_stem=False, mask_shape=(H // 2, W // 2))
+    # Part masks at half resolution: resized (nearest) to the image.
+    instructions = build_v2(root, ann, "grasp_label", "part_mask", mask_shape=(H // 2, W // 2))
     ds = GraspAnythingDataset(root, "test_seen", annotations_root=ann, version="grasp-anything++")
     _check_v2(ds, instructions)
+
+
+def test_v2_object_masks_are_not_part_masks(tmp_path):
+    # a <hash>_<obj>.npy mask is the whole object's: a part's mask matches its full stem only
+    build_v2(tmp_path, mask_by_stem=False)
+    assert all(s.mask is None for s in GraspAnythingDataset(tmp_path, "test_seen"))
+
+
+BASE_ROWS = [[1.0, 5.0, 5.0, 3.0, 2.0, 0.0]]  # the base release's whole-object labels
+NEGATIVE_ROWS = [[0.0, 40.0, 40.0, 9.0, 9.0, 80.0]]
+
+
+def build_as_released(images: Path, ann: Path, keys=None) -> dict[str, str]:
+    """The Grasp-Anything++ download as released (annotations only: grasp_instructions/,
+    grasp_label_positive/, grasp_label_negative/, part_mask/), its images in the base
+    Grasp-Anything release's root, which holds its own grasp_label_positive/ (whole
+    objects), mask/ and scene_description/ beside image/."""
+    instructions = {}
+    for key in keys or [*V2_TEST_KEYS, V2_TRAIN_KEY]:
+        image_id, obj = _split_key(key)
+        _write_image(images, image_id)
+        _write_label(images / "grasp_label_positive" / f"{key}.pt", BASE_ROWS)
+        _write_mask(images / "mask" / f"{key}.npy")
+        _write_pickle(images / "scene_description" / f"{image_id}.pkl", ("a scene", NAMES))
+        for part in ("skin", "stem"):
+            stem = f"{key}_{part}"
+            _write_label(ann / "grasp_label_positive" / f"{stem}.pt", LABEL_ROWS)
+            _write_label(ann / "grasp_label_negative" / f"{stem}.pt", NEGATIVE_ROWS)
+            instructions[stem] = f"Lift object {obj} by its {part}."
+            _write_pickle(ann / "grasp_instructions" / f"{stem}.pkl", instructions[stem])
+            _write_mask(ann / "part_mask" / f"{stem}.npy")
+    return instructions
+
+
+def test_v2_as_released_two_roots(tmp_path):
+    images, ann = tmp_path / "grasp-anything", tmp_path / "grasp-anything++"
+    instructions = build_as_released(images, ann)
+    ds = GraspAnythingDataset(images, "test_seen", annotations_root=ann, version="grasp-anything++")
+    assert sorted(set(ds.keys)) == sorted(V2_TEST_KEYS) and len(ds) == 2 * len(V2_TEST_KEYS)
+    for s in ds:
+        stem = f"{s.meta['key']}_{s.meta['part']}"
+        assert s.prompt == instructions[stem]
+        # positives of the annotations root only: never the negatives, never the base release's labels
+        assert s.meta["label_file"] == str(ann / "grasp_label_positive" / f"{stem}.pt")
+        assert s.grasps == label_rows_to_grasps(LABEL_ROWS)
+        assert s.mask is not None and s.mask.sum() == (H // 2) * (W // 4)
+    # the base release's own mask/ (whole objects) is never a part mask
+    (ann / "part_mask").rename(tmp_path / "elsewhere")
+    ds = GraspAnythingDataset(images, "test_seen", annotations_root=ann, version="grasp-anything++")
+    assert all(s.mask is None for s in ds)
+
+
+def test_v2_lgd_layout_masks_beside_the_images(tmp_path):
+    # LGD's loader: positive_grasp/ and grasp_instructions/, with prompt/ and mask/ beside image/
+    images, ann = tmp_path / "images", tmp_path / "ann"
+    instructions = build_v2(images, ann, "positive_grasp", "mask")
+    (ann / "mask").rename(images / "mask")
+    (ann / "prompt").rename(images / "prompt")
+    ds = GraspAnythingDataset(images, "test_seen", annotations_root=ann, version="grasp-anything++")
+    _check_v2(ds, instructions)
+
+
+def test_own_split_lists_keep_their_order_and_all_leaves_out_the_test_lists(tmp_path):
+    images, ann, lists = tmp_path / "images", tmp_path / "ann", tmp_path / "splits"
+    keys = [*V2_TEST_KEYS, V2_TRAIN_KEY]
+    build_as_released(images, ann, keys)
+    lists.mkdir()
+    (lists / "train.txt").write_text("\n".join(reversed(keys)) + "\n")
+    (lists / "test_seen.txt").write_text(keys[0] + "\n")
+    (lists / "test_unseen.txt").write_text("")
+    ds = GraspAnythingDataset(images, "train", annotations_root=ann, version="grasp-anything++", splits_dir=lists)
+    assert ds.keys == [k for k in reversed(keys) for _ in range(2)]  # the list's order, parts together
+    every = GraspAnythingDataset(images, "all", annotations_root=ann, version="grasp-anything++", splits_dir=lists)
+    assert set(every.keys) == set(keys[1:])
+    with pytest.raises(FileNotFoundError, match="no val.txt"):
+        GraspAnythingDataset(images, "val", annotations_root=ann, version="grasp-anything++", splits_dir=lists)
 
 
 # --------------------------------------------------------------------------- errors
