@@ -93,6 +93,34 @@ class Grasp:
         return Grasp(*transform_rects(as_array([self]), matrix, offset)[0])
 
 
+def grasp_from_corners(corners: Sequence[Sequence[float]] | np.ndarray) -> Grasp:
+    """The grasp of a rectangle given by its 4 corners p0..p3, as (x, y) image pixels.
+
+    GR-ConvNet's reading of Cornell's ``cpos`` rectangles (``GraspRectangle``): centre =
+    mean of the 4 points, opening (``width``) = |p1 - p0|, jaw size (``height``) =
+    |p2 - p1|, angle = direction of the edge p0 -> p1, counter-clockwise on screen
+    (``atan2(-dy, dx)``: y points down). For an exact rectangle the result's ``corners()``
+    are the same 4 points (the same cycle, possibly started at another corner or run the
+    other way). For a hand-drawn near-rectangle it is that reference's reading, edge p0->p1
+    and p1->p2 measured as drawn. Coordinates are kept as floats (the reference rounds
+    them to integers first). ValueError unless ``corners`` is 4x2 and finite.
+    """
+    p = np.asarray(corners, dtype=np.float64)
+    if p.shape != (4, 2):
+        raise ValueError(f"corners must be 4 (x, y) points, got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError(f"corners must be finite numbers, got {p.tolist()}")
+    (x0, y0), (x1, y1), (x2, y2) = p[0], p[1], p[2]
+    cx, cy = p.mean(axis=0)
+    return Grasp(
+        x=float(cx),
+        y=float(cy),
+        width=math.hypot(x1 - x0, y1 - y0),
+        height=math.hypot(x2 - x1, y2 - y1),
+        angle=math.degrees(math.atan2(-(y1 - y0), x1 - x0)),
+    )
+
+
 def _polygon_area(poly: np.ndarray) -> float:
     """Signed area by the shoelace formula (positive for counter-clockwise in x-right/y-up)."""
     if len(poly) < 3:
