@@ -1,8 +1,18 @@
 """Data sources for LLGD. Every source yields ``Sample``s with the image as stored and the
 target's grasps in its pixels; resizing belongs to the model's input pipeline."""
 
+from .common import DEFAULT_PROMPT
+from .folder import FolderDataset, write_folder
 from .grasp_anything import DatasetLayoutError, GraspAnythingDataset
 from .sample import Sample
 from .synthetic import SyntheticDataset
 
-__all__ = ["DatasetLayoutError", "GraspAnythingDataset", "Sample", "SyntheticDataset"]
+__all__ = [
+    "DEFAULT_PROMPT",
+    "DatasetLayoutError",
+    "FolderDataset",
+    "GraspAnythingDataset",
+    "Sample",
+    "SyntheticDataset",
+    "write_folder",
+]
