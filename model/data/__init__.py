@@ -2,12 +2,14 @@
 target's grasps in its pixels; resizing belongs to the model's input pipeline."""
 
 from .common import DEFAULT_PROMPT
+from .cornell import CornellDataset
 from .folder import FolderDataset, write_folder
 from .grasp_anything import DatasetLayoutError, GraspAnythingDataset
 from .sample import Sample
 from .synthetic import SyntheticDataset
 
 __all__ = [
+    "CornellDataset",
     "DEFAULT_PROMPT",
     "DatasetLayoutError",
     "FolderDataset",
