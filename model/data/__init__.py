@@ -5,6 +5,7 @@ from .common import DEFAULT_PROMPT
 from .cornell import CornellDataset
 from .folder import FolderDataset, write_folder
 from .grasp_anything import DatasetLayoutError, GraspAnythingDataset
+from .jacquard import JacquardDataset
 from .sample import Sample
 from .synthetic import SyntheticDataset
 
@@ -14,6 +15,7 @@ __all__ = [
     "DatasetLayoutError",
     "FolderDataset",
     "GraspAnythingDataset",
+    "JacquardDataset",
     "Sample",
     "SyntheticDataset",
     "write_folder",

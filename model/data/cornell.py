@@ -142,7 +142,7 @@ class CornellDataset:
         for folder in ["", *sorted(subdirs)]:
             files = root_files if folder == "" else scan(self.root / folder)[0]
             names = set(files)
-            for name in files:
+            for name in sorted(files):  # by name: the same messages on every file system
                 m = _CPOS.match(name)
                 if m is None:
                     continue
