@@ -34,6 +34,15 @@ def check_prompt(prompt: object) -> str:
     return prompt.strip()
 
 
+def check_split(split: str, offered: Sequence[str], splits_dir: object, source: str) -> None:
+    """ValueError unless ``split`` is one of ``offered``; with ``splits_dir`` any name is
+    allowed (its list file must exist: :func:`split_file` says so when it does not)."""
+    if splits_dir is None and split not in offered:
+        raise ValueError(
+            f"unknown split {split!r} for {source}; valid splits: {', '.join(offered)} (or pass splits_dir)"
+        )
+
+
 def tail_split(keys: Sequence[str], split: str) -> list[int]:
     """Indices into ``keys`` (already sorted) of ``split``: ``train`` = the first
     ``floor(0.9 * n)``, ``test`` = the rest."""

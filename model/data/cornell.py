@@ -36,6 +36,7 @@ from model.data.common import (
     MAX_LISTED,
     TAIL_SPLITS,
     check_prompt,
+    check_split,
     examples,
     found,
     read_rgb,
@@ -105,8 +106,7 @@ class CornellDataset:
         self.root = Path(root)
         self.split = split
         self.prompt = check_prompt(prompt)
-        if splits_dir is None and split not in TAIL_SPLITS:
-            raise ValueError(f"unknown split {split!r} for cornell; valid splits: {', '.join(TAIL_SPLITS)} (or pass splits_dir)")
+        check_split(split, TAIL_SPLITS, splits_dir, SOURCE)
         entries = self._find()  # sorted (rel, key, image path, cpos path)
         keys = [e[1] for e in entries]
         if splits_dir is not None:
@@ -153,7 +153,9 @@ class CornellDataset:
                     lacking.append(str(self.root / folder / image))
                     continue
                 if stem in seen:
-                    raise DatasetLayoutError(f"{stem} is twice in {self.root}: {seen[stem]} and {rel}; keys must be unique")
+                    raise DatasetLayoutError(
+                        f"{stem} is twice in {self.root}: {seen[stem]} and {rel}; keys must be unique"
+                    )
                 seen[stem] = rel
                 entries.append((rel, stem, self.root / folder / image, self.root / folder / name))
         if lacking:

@@ -49,7 +49,16 @@ import cv2
 import numpy as np
 
 from core.grasp import Grasp
-from model.data.common import MAX_LISTED, examples, found, read_png_mask, read_rgb, read_split_order, scan
+from model.data.common import (
+    MAX_LISTED,
+    check_split,
+    examples,
+    found,
+    read_png_mask,
+    read_rgb,
+    read_split_order,
+    scan,
+)
 from model.data.grasp_anything import DatasetLayoutError, v1_is_test_key
 from model.data.sample import Sample
 
@@ -90,8 +99,7 @@ class FolderDataset:
     ) -> None:
         self.root = Path(root)
         self.split = split
-        if splits_dir is None and split not in SPLITS:
-            raise ValueError(f"unknown split {split!r} for folder; valid splits: {', '.join(SPLITS)} (or pass splits_dir)")
+        check_split(split, SPLITS, splits_dir, SOURCE)
         self.left_out: dict[str, int] = {}  # nothing is skipped: a bad line is an error
         self.labels_path = self.root / LABELS_FILE
         if not self.labels_path.is_file():
@@ -130,7 +138,9 @@ class FolderDataset:
                     listings[folder] = set()
             return name in listings[folder]
 
-        missing = [f"line {l.line}: {rel}" for l in lines for rel in (l.key, l.mask) if rel is not None and not exists(rel)]
+        missing = [
+            f"line {l.line}: {rel}" for l in lines for rel in (l.key, l.mask) if rel is not None and not exists(rel)
+        ]
         if missing:
             raise DatasetLayoutError(
                 f"{self.labels_path}: {len(missing)} image or mask files it names are not in {self.root} "
@@ -205,13 +215,17 @@ def _parse_line(text: str, number: int) -> _Line:
     except json.JSONDecodeError as exc:
         raise _BadLine(f"not valid JSON ({exc.msg} at column {exc.colno})") from None
     if not isinstance(obj, dict):
-        raise _BadLine(f"expected a JSON object {{\"image\": ..., \"prompt\": ..., \"grasps\": [...]}}, got {type(obj).__name__}")
+        raise _BadLine(
+            f"expected a JSON object {{\"image\": ..., \"prompt\": ..., \"grasps\": [...]}}, got {type(obj).__name__}"
+        )
     for name in ("image", "prompt", "grasps"):
         if name not in obj:
             raise _BadLine(f"missing field {name!r} (a line needs image, prompt and grasps)")
     key = _relative_path(obj["image"], "image")
     if not key.lower().endswith(IMAGE_SUFFIXES):
-        raise _BadLine(f"image {obj['image']!r} is not an image file name (expected one of {', '.join(IMAGE_SUFFIXES)})")
+        raise _BadLine(
+            f"image {obj['image']!r} is not an image file name (expected one of {', '.join(IMAGE_SUFFIXES)})"
+        )
     prompt = obj["prompt"]
     if not isinstance(prompt, str) or not prompt.strip():
         raise _BadLine(f"prompt must be a non-empty string, got {prompt!r}")
@@ -365,7 +379,9 @@ def _record(
         raise ValueError(f"{what}: split_of gave {split!r}; expected one of {', '.join(SPLITS)} or None")
     if image in image_split:
         if image_split[image] != split:
-            raise ValueError(f"{what}: split {split!r}, but an earlier sample of the same image has {image_split[image]!r}")
+            raise ValueError(
+                f"{what}: split {split!r}, but an earlier sample of the same image has {image_split[image]!r}"
+            )
     else:
         if not cv2.imwrite(str(out / image), cv2.cvtColor(sample.image, cv2.COLOR_RGB2BGR), params):
             raise OSError(f"could not write {out / image}")

@@ -41,6 +41,7 @@ from model.data.common import (
     DEFAULT_PROMPT,
     TAIL_SPLITS,
     check_prompt,
+    check_split,
     examples,
     found,
     read_png_mask,
@@ -81,7 +82,9 @@ def jacquard_lines_to_grasps(text: str, path: str | os.PathLike[str] = "<text>")
                 raise ValueError
             x, y, theta, opening, jaws = (float(f) for f in fields)
         except ValueError:
-            raise ValueError(f"{path}, line {n}: expected 'x;y;theta;opening;jaws' (five numbers), got {line!r}") from None
+            raise ValueError(
+                f"{path}, line {n}: expected 'x;y;theta;opening;jaws' (five numbers), got {line!r}"
+            ) from None
         if not all(math.isfinite(v) for v in (x, y, theta, opening, jaws)) or opening <= 0 or jaws <= 0:
             continue
         grasps.append(Grasp(x=x, y=y, width=opening, height=jaws, angle=-theta))  # theta is clockwise
@@ -105,8 +108,7 @@ class JacquardDataset:
         self.root = Path(root)
         self.split = split
         self.prompt = check_prompt(prompt)
-        if splits_dir is None and split not in TAIL_SPLITS:
-            raise ValueError(f"unknown split {split!r} for jacquard; valid splits: {', '.join(TAIL_SPLITS)} (or pass splits_dir)")
+        check_split(split, TAIL_SPLITS, splits_dir, SOURCE)
         items = self._find()
         keys = [it.key for it in items]
         if splits_dir is not None:
@@ -116,7 +118,9 @@ class JacquardDataset:
             self._items = [items[i] for i in tail_split(keys, split)]
         self.left_out: dict[str, int] = {}  # labels are read lazily: nothing is skipped up front
         if not self._items:
-            raise DatasetLayoutError(f"split {split!r} of the Jacquard dataset at {self.root} holds no image ({len(items)} in all)")
+            raise DatasetLayoutError(
+                f"split {split!r} of the Jacquard dataset at {self.root} holds no image ({len(items)} in all)"
+            )
 
     def _find(self) -> list[_Item]:
         """Every ``<k>_<hash>_grasps.txt`` with its RGB image under ``root`` (one listing
@@ -135,7 +139,8 @@ class JacquardDataset:
                 files, dirs = scan(folder)
             except OSError as exc:
                 raise DatasetLayoutError(f"cannot list {folder}: {exc}") from None
-            pending.extend(folder / d for d in sorted(dirs, reverse=True))  # depth-first, by name: errors are the same everywhere
+            # depth-first, by name: the same messages on every file system
+            pending.extend(folder / d for d in sorted(dirs, reverse=True))
             names = set(files)
             for name in sorted(files):
                 m = _GRASPS.match(name)
@@ -146,13 +151,17 @@ class JacquardDataset:
                     lacking.append(str(folder / f"{key}_RGB.png"))
                     continue
                 if key in seen:
-                    raise DatasetLayoutError(f"{key} is twice under {self.root}: in {seen[key]} and {folder}; keys must be unique")
+                    raise DatasetLayoutError(
+                        f"{key} is twice under {self.root}: in {seen[key]} and {folder}; keys must be unique"
+                    )
                 seen[key] = folder
                 if f"{key}_mask.png" in names:
                     masks.add(key)
                 items.append(_Item(key, f"{folder.name}/{name}", folder))
         if lacking:
-            raise DatasetLayoutError(f"{len(lacking)} Jacquard grasp files have no RGB image beside them (e.g. {examples(lacking)})")
+            raise DatasetLayoutError(
+                f"{len(lacking)} Jacquard grasp files have no RGB image beside them (e.g. {examples(lacking)})"
+            )
         if not items:
             raise DatasetLayoutError(
                 f"no Jacquard dataset under {self.root}: expected <hash>/<k>_<hash>_RGB.png with "

@@ -55,7 +55,8 @@ def test_horizontal_by_eye():
 
 
 def test_turned_30_by_eye():
-    assert np.allclose(TURNED_30, [(77.6795, 101.3397), (112.3205, 81.3397), (122.3205, 98.6603), (87.6795, 118.6603)], atol=1e-4)
+    written_out = [(77.6795, 101.3397), (112.3205, 81.3397), (122.3205, 98.6603), (87.6795, 118.6603)]
+    assert np.allclose(TURNED_30, written_out, atol=1e-4)
     g = grasp_from_corners(TURNED_30)
     assert g.x == pytest.approx(100) and g.y == pytest.approx(100)
     assert g.width == pytest.approx(40) and g.height == pytest.approx(20)
@@ -100,7 +101,8 @@ def test_exact_rectangles_give_their_corners_back():
         assert angle_difference(h, Grasp(0, 0, 1, 1, angle)) < 1e-9
 
 
-@pytest.mark.parametrize("bad", [[(0, 0), (1, 0), (1, 1)], [(0, 0), (1, 0), (1, 1), (0, float("nan"))], np.zeros((4, 3))])
+@pytest.mark.parametrize("bad", [[(0, 0), (1, 0), (1, 1)], [(0, 0), (1, 0), (1, 1), (0, float("nan"))],
+                                 np.zeros((4, 3))])
 def test_bad_corners(bad):
     with pytest.raises(ValueError, match="corners"):
         grasp_from_corners(bad)

@@ -22,7 +22,8 @@ RED_BGR = (0, 0, 255)
 HORIZONTAL = [(10.0, 20.0), (50.0, 20.0), (50.0, 30.0), (10.0, 30.0)]  # opening 40 along x, jaws 10
 S3 = 10.0 * math.sqrt(3.0)
 # Turned 30 degrees counter-clockwise on screen about (100, 100): opening 40, jaws 20.
-TURNED_30 = [(100 - S3 - 5, 110 - S3 / 2), (100 + S3 - 5, 90 - S3 / 2), (100 + S3 + 5, 90 + S3 / 2), (100 - S3 + 5, 110 + S3 / 2)]
+TURNED_30 = [(100 - S3 - 5, 110 - S3 / 2), (100 + S3 - 5, 90 - S3 / 2),
+             (100 + S3 + 5, 90 + S3 / 2), (100 - S3 + 5, 110 + S3 / 2)]
 ROUNDED = [(253.0, 319.7), (309.0, 324.0), (307.0, 350.0), (251.0, 345.0)]  # hand-drawn, like the release
 NAN_RECT = [(10.0, 20.0), (float("nan"), float("nan")), (50.0, 30.0), (10.0, 30.0)]
 

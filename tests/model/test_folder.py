@@ -52,7 +52,8 @@ def _small(root: Path) -> None:
          "split": "train", "part": "handle", "mask": "masks/a_handle.png"},
         "",  # blank lines are fine
         {"image": "./photos/a.png", "prompt": "  grasp the red mug  ", "grasps": [
-            {"x": 5, "y": 6, "width": 4, "height": 2, "angle": -120}, {"x": 7.25, "y": 8, "width": 1, "height": 1, "angle": 90}]},
+            {"x": 5, "y": 6, "width": 4, "height": 2, "angle": -120},
+            {"x": 7.25, "y": 8, "width": 1, "height": 1, "angle": 90}]},
         {"image": "photos/b.jpg", "prompt": "grasp the banana", "grasps": [], "split": "test"},
     ])
 
@@ -139,7 +140,9 @@ def test_no_labels_file_says_what_was_found(tmp_path):
         FolderDataset(tmp_path)
 
 
-GOOD = {"image": "photos/a.png", "prompt": "grasp it", "grasps": [{"x": 1, "y": 2, "width": 3, "height": 4, "angle": 5}]}
+GOOD = {"image": "photos/a.png", "prompt": "grasp it",
+        "grasps": [{"x": 1, "y": 2, "width": 3, "height": 4, "angle": 5}]}
+_LINE = '{"image": "photos/a.png", "prompt": "p", "grasps": [{"x": %s, "y": 2, "width": %s, "height": 4, "angle": 5}]}'
 
 
 def _with(**changes):
@@ -174,8 +177,8 @@ _DROP = object()
     (_with_grasp(height=0), "width and height must be > 0"),
     (_with_grasp(x="12"), r"grasps\[0\]\.x must be a number"),
     (_with_grasp(y=True), r"grasps\[0\]\.y must be a number"),
-    ('{"image": "photos/a.png", "prompt": "p", "grasps": [{"x": NaN, "y": 2, "width": 3, "height": 4, "angle": 5}]}', "must be finite"),
-    ('{"image": "photos/a.png", "prompt": "p", "grasps": [{"x": 1, "y": 2, "width": 1e999, "height": 4, "angle": 5}]}', "must be finite"),
+    (_LINE % ("NaN", "3"), r"grasps\[0\]\.x must be finite"),  # Python's json reads NaN
+    (_LINE % ("1", "1e999"), r"grasps\[0\]\.width must be finite"),  # and overflows to inf
     (_with(image="../outside.png"), "escapes the folder"),
     (_with(image="photos/../../outside.png"), "escapes the folder"),
     (_with(image="/etc/a.png"), "is absolute"),

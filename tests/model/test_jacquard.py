@@ -25,7 +25,8 @@ HASH_A, HASH_B = "1a2b3c4d5e", "0f9e8d7c6b"  # B sorts first although it is in t
 # u = (cos 30, sin 30), v = (-sin 30, cos 30); p0 = c - 20u - 10v, p1 = c + 20u - 10v, ...
 S3 = 10.0 * math.sqrt(3.0)
 CORNERS_0 = [(80, 90), (120, 90), (120, 110), (80, 110)]
-CORNERS_30 = [(100 - S3 + 5, 90 - S3 / 2), (100 + S3 + 5, 110 - S3 / 2), (100 + S3 - 5, 110 + S3 / 2), (100 - S3 - 5, 90 + S3 / 2)]
+CORNERS_30 = [(100 - S3 + 5, 90 - S3 / 2), (100 + S3 + 5, 110 - S3 / 2),
+              (100 + S3 - 5, 110 + S3 / 2), (100 - S3 - 5, 90 + S3 / 2)]
 # four lines; the last two share position and angle and differ only in jaw size; the file
 # ends without a newline, on a two-digit number
 GRASPS_TXT = "100;100;0;40;20\n100;100;30;40;20\n50.5;60.25;-45;30;10\n50.5;60.25;-45;30;12"
@@ -81,7 +82,10 @@ def test_reads_the_release_layout(tmp_path):
     g0, g30, g10, g12 = s.grasps  # all four kept: the last two differ only in jaw size
     assert (g0.x, g0.y, g0.width, g0.height, g0.angle) == (100, 100, 40, 20, 0)
     assert (g30.width, g30.height, g30.angle) == (40, 20, -30)
+    assert np.allclose(CORNERS_30, [(87.6795, 81.3397), (122.3205, 101.3397), (112.3205, 118.6603), (77.6795, 98.6603)],
+                       atol=1e-4)  # p0 -> p1 runs right and down the screen: clockwise
     assert np.allclose(g0.corners(), CORNERS_0) and np.allclose(g30.corners(), CORNERS_30)
+    assert np.allclose(g30.corners(), reference_corners("100;100;30;40;20"))
     assert (g10.x, g10.y, g10.width, g10.angle) == (50.5, 60.25, 30, 45) == (g12.x, g12.y, g12.width, g12.angle)
     assert (g10.height, g12.height) == (10, 12)  # the last line, without newline, keeps its last digit
     train = JacquardDataset(tmp_path, "train", prompt="lift it")
@@ -112,14 +116,16 @@ def test_same_order_as_reference_for_folded_angles():
     # theta in [-90, 90): no fold, the reference's corner order exactly
     rng = np.random.default_rng(1)
     for _ in range(100):
-        x, y, theta, o, j = rng.uniform(0, 1024), rng.uniform(0, 1024), rng.uniform(-89.9, 89.9), rng.uniform(1, 90), rng.uniform(1, 40)
-        line = f"{x};{y};{theta};{o};{j}"
+        x, y = rng.uniform(0, 1024, 2)
+        theta, opening, jaws = rng.uniform(-89.9, 89.9), rng.uniform(1, 90), rng.uniform(1, 40)
+        line = f"{x};{y};{theta};{opening};{jaws}"
         (g,) = jacquard_lines_to_grasps(line)
         assert np.allclose(g.corners(), reference_corners(line))
 
 
 def test_lines_dropped_and_malformed(tmp_path):
-    assert jacquard_lines_to_grasps("\n1;2;3;0;5\n1;2;3;4;-1\nnan;2;3;4;5\n\n7;8;9;10;11\r\n") == [Grasp(7, 8, 10, 11, -9)]
+    text = "\n1;2;3;0;5\n1;2;3;4;-1\nnan;2;3;4;5\n\n7;8;9;10;11\r\n"  # blank, sizes <= 0, NaN, CRLF
+    assert jacquard_lines_to_grasps(text) == [Grasp(7, 8, 10, 11, -9)]
     with pytest.raises(ValueError, match=r"f\.txt, line 2: expected 'x;y;theta;opening;jaws'"):
         jacquard_lines_to_grasps("1;2;3;4;5\n1;2;3;4\n", "f.txt")
     with pytest.raises(ValueError, match="line 1: .*'1,2,3,4,5'"):
