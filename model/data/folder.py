@@ -260,21 +260,26 @@ def _relative_path(value: Any, field: str) -> str:
 
 
 def _number(value: Any, what: str) -> float:
-    # bool is an int in Python; true/false is not a coordinate
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    # exact types: bool is an int subclass, and true/false is not a coordinate
+    if type(value) is float:
+        number = value
+    elif type(value) is int:
+        number = float(value) if abs(value) < 2**1023 else math.inf  # a huge int cannot become a float
+    else:
         raise _BadLine(f"{what} must be a number, got {json.dumps(value)}")
-    if not math.isfinite(value):
+    if not math.isfinite(number):
         raise _BadLine(f"{what} must be finite, got {value}")
-    return float(value)
+    return number
 
 
 def _grasp(g: Any, i: int) -> tuple[float, float, float, float, float]:
     if not isinstance(g, dict):
         raise _BadLine(f"grasps[{i}] must be an object with {', '.join(GRASP_FIELDS)}, got {json.dumps(g)}")
-    lacking = [f for f in GRASP_FIELDS if f not in g]
-    if lacking:
-        raise _BadLine(f"grasps[{i}] lacks {', '.join(lacking)} (a grasp needs {', '.join(GRASP_FIELDS)})")
-    x, y, w, h, a = (_number(g[f], f"grasps[{i}].{f}") for f in GRASP_FIELDS)
+    try:
+        x, y, w, h, a = [_number(g[f], f"grasps[{i}].{f}") for f in GRASP_FIELDS]
+    except KeyError:
+        lacking = [f for f in GRASP_FIELDS if f not in g]
+        raise _BadLine(f"grasps[{i}] lacks {', '.join(lacking)} (a grasp needs {', '.join(GRASP_FIELDS)})") from None
     if w <= 0 or h <= 0:
         raise _BadLine(f"grasps[{i}]: width and height must be > 0, got width {w}, height {h}")
     return x, y, w, h, a
@@ -292,10 +297,8 @@ def _image_splits(lines: list[_Line], path: Path) -> dict[str, str]:
                 f"{path}, line {l.line}: split {l.split!r} for {l.key}, but line {earlier[1]} gives it "
                 f"{earlier[0]!r}; the lines of one image share one split"
             )
-    return {
-        l.key: given[l.key][0] if l.key in given else ("test" if v1_is_test_key(l.key) else "train")
-        for l in lines
-    }
+    keys = dict.fromkeys(l.key for l in lines)  # each image once, in order
+    return {k: given[k][0] if k in given else ("test" if v1_is_test_key(k) else "train") for k in keys}
 
 
 # --------------------------------------------------------------------------- writing

@@ -179,6 +179,7 @@ _DROP = object()
     (_with_grasp(y=True), r"grasps\[0\]\.y must be a number"),
     (_LINE % ("NaN", "3"), r"grasps\[0\]\.x must be finite"),  # Python's json reads NaN
     (_LINE % ("1", "1e999"), r"grasps\[0\]\.width must be finite"),  # and overflows to inf
+    (_LINE % ("1", "1" + "0" * 400), r"grasps\[0\]\.width must be finite"),  # an int too big for a float
     (_with(image="../outside.png"), "escapes the folder"),
     (_with(image="photos/../../outside.png"), "escapes the folder"),
     (_with(image="/etc/a.png"), "is absolute"),
