@@ -408,3 +408,38 @@ def _record(
             masks_written.add(mask)
         record["mask"] = mask
     return record
+
+
+# --------------------------------------------------------------------------- checking a folder
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m model.data.folder ROOT [--splits-dir DIR]``: check a folder's labels (every
+    line, every file named) and print what each split holds; exit status 1 on an error."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m model.data.folder", description=main.__doc__)
+    parser.add_argument("root", help="the folder holding labels.jsonl")
+    parser.add_argument("--splits-dir", default=None, help="split lists of your own (<split>.txt)")
+    args = parser.parse_args(argv)
+    splits = SPLITS
+    if args.splits_dir is not None:
+        splits = tuple(sorted(p.stem for p in Path(args.splits_dir).glob("*.txt")))
+    for split in splits:
+        try:
+            ds = FolderDataset(args.root, split, splits_dir=args.splits_dir)
+        except DatasetLayoutError as exc:
+            if "holds no line" not in str(exc):
+                print(f"error: {exc}")
+                return 1
+            print(f"{split}: no line")
+            continue
+        absent = sum(not l.grasps for l in ds._items)
+        parts = sum(l.part is not None for l in ds._items)
+        print(f"{split}: {len(ds)} lines, {len(set(ds.keys))} images, {absent} absent targets, "
+              f"{sum(len(l.grasps) for l in ds._items)} grasps, {parts} lines with a part")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

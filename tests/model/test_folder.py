@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -18,6 +20,7 @@ from model.data.sample import Sample
 
 H, W = 24, 32
 RED_BGR = (0, 0, 255)  # what cv2 writes; the reader must give RGB (255, 0, 0)
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _image(path: Path, color=RED_BGR, shape=(H, W)) -> None:
@@ -297,3 +300,15 @@ def test_write_folder_is_atomic(tmp_path):
     assert (out / LABELS_FILE).read_text() == before  # the old folder still reads as it was
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
     assert [s.prompt for s in FolderDataset(out, "train")] == ["first"]
+
+
+def test_check_command(tmp_path):
+    _small(tmp_path)
+    out = subprocess.run([sys.executable, "-m", "model.data.folder", str(tmp_path)], capture_output=True, text=True,
+                         cwd=REPO, check=True).stdout
+    assert "train: 2 lines, 1 images, 0 absent targets, 3 grasps, 1 lines with a part" in out
+    assert "test: 1 lines, 1 images, 1 absent targets, 0 grasps, 0 lines with a part" in out
+    (tmp_path / LABELS_FILE).write_text('{"image": "photos/a.png"}\n')
+    bad = subprocess.run([sys.executable, "-m", "model.data.folder", str(tmp_path)], capture_output=True, text=True,
+                         cwd=REPO)
+    assert bad.returncode == 1 and "line 1: missing field 'prompt'" in bad.stdout
