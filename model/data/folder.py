@@ -40,7 +40,7 @@ import json
 import math
 import os
 import posixpath
-import tempfile
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -337,9 +337,11 @@ def write_folder(
     (out / "images").mkdir(parents=True, exist_ok=True)
     image_split: dict[str, str | None] = {}  # image file -> its split, for the one-split-per-image rule
     masks_written: set[str] = set()
-    fd, tmp = tempfile.mkstemp(prefix=f".{LABELS_FILE}.", suffix=".tmp", dir=out)
+    # a name of its own ("x": never an existing file), with the umask's permissions (mkstemp
+    # would make it private to this user, and the run folder is read by others, e.g. a build)
+    tmp = out / f".{LABELS_FILE}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
+        with open(tmp, "x", encoding="utf-8") as f:
             for n, sample in enumerate(samples):
                 record = _record(sample, n, out, ext, params, image_split, masks_written, split_of)
                 f.write(json.dumps(record, ensure_ascii=False) + "\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -240,6 +241,9 @@ def test_write_folder_round_trip_png(tmp_path):
     splits = {id(s): ("test" if i % 4 == 0 else "train") for i, s in enumerate(samples)}
     out = write_folder(tmp_path / "copy", iter(samples), image_format="png", split_of=lambda s: splits[id(s)])
     assert out == tmp_path / "copy" and (out / LABELS_FILE).is_file()
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert (out / LABELS_FILE).stat().st_mode & 0o777 == 0o666 & ~umask  # not private to this user
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
     back = [*FolderDataset(out, "train"), *FolderDataset(out, "test")]
     order = [i for i in range(len(samples)) if i % 4 != 0] + [i for i in range(len(samples)) if i % 4 == 0]
