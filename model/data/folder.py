@@ -40,7 +40,7 @@ import json
 import math
 import os
 import posixpath
-import tempfile
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -337,9 +337,11 @@ def write_folder(
     (out / "images").mkdir(parents=True, exist_ok=True)
     image_split: dict[str, str | None] = {}  # image file -> its split, for the one-split-per-image rule
     masks_written: set[str] = set()
-    fd, tmp = tempfile.mkstemp(prefix=f".{LABELS_FILE}.", suffix=".tmp", dir=out)
+    # a name of its own ("x": never an existing file), with the umask's permissions (mkstemp
+    # would make it private to this user, and the run folder is read by others, e.g. a build)
+    tmp = out / f".{LABELS_FILE}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
+        with open(tmp, "x", encoding="utf-8") as f:
             for n, sample in enumerate(samples):
                 record = _record(sample, n, out, ext, params, image_split, masks_written, split_of)
                 f.write(json.dumps(record, ensure_ascii=False) + "\n")
@@ -408,3 +410,38 @@ def _record(
             masks_written.add(mask)
         record["mask"] = mask
     return record
+
+
+# --------------------------------------------------------------------------- checking a folder
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m model.data.folder ROOT [--splits-dir DIR]``: check a folder's labels (every
+    line, every file named) and print what each split holds; exit status 1 on an error."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m model.data.folder", description=main.__doc__)
+    parser.add_argument("root", help="the folder holding labels.jsonl")
+    parser.add_argument("--splits-dir", default=None, help="split lists of your own (<split>.txt)")
+    args = parser.parse_args(argv)
+    splits = SPLITS
+    if args.splits_dir is not None:
+        splits = tuple(sorted(p.stem for p in Path(args.splits_dir).glob("*.txt")))
+    for split in splits:
+        try:
+            ds = FolderDataset(args.root, split, splits_dir=args.splits_dir)
+        except DatasetLayoutError as exc:
+            if "holds no line" not in str(exc):
+                print(f"error: {exc}")
+                return 1
+            print(f"{split}: no line")
+            continue
+        absent = sum(not l.grasps for l in ds._items)
+        parts = sum(l.part is not None for l in ds._items)
+        print(f"{split}: {len(ds)} lines, {len(set(ds.keys))} images, {absent} absent targets, "
+              f"{sum(len(l.grasps) for l in ds._items)} grasps, {parts} lines with a part")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

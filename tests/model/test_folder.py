@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -18,6 +21,7 @@ from model.data.sample import Sample
 
 H, W = 24, 32
 RED_BGR = (0, 0, 255)  # what cv2 writes; the reader must give RGB (255, 0, 0)
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _image(path: Path, color=RED_BGR, shape=(H, W)) -> None:
@@ -237,6 +241,9 @@ def test_write_folder_round_trip_png(tmp_path):
     splits = {id(s): ("test" if i % 4 == 0 else "train") for i, s in enumerate(samples)}
     out = write_folder(tmp_path / "copy", iter(samples), image_format="png", split_of=lambda s: splits[id(s)])
     assert out == tmp_path / "copy" and (out / LABELS_FILE).is_file()
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert (out / LABELS_FILE).stat().st_mode & 0o777 == 0o666 & ~umask  # not private to this user
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
     back = [*FolderDataset(out, "train"), *FolderDataset(out, "test")]
     order = [i for i in range(len(samples)) if i % 4 != 0] + [i for i in range(len(samples)) if i % 4 == 0]
@@ -297,3 +304,15 @@ def test_write_folder_is_atomic(tmp_path):
     assert (out / LABELS_FILE).read_text() == before  # the old folder still reads as it was
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
     assert [s.prompt for s in FolderDataset(out, "train")] == ["first"]
+
+
+def test_check_command(tmp_path):
+    _small(tmp_path)
+    out = subprocess.run([sys.executable, "-m", "model.data.folder", str(tmp_path)], capture_output=True, text=True,
+                         cwd=REPO, check=True).stdout
+    assert "train: 2 lines, 1 images, 0 absent targets, 3 grasps, 1 lines with a part" in out
+    assert "test: 1 lines, 1 images, 1 absent targets, 0 grasps, 0 lines with a part" in out
+    (tmp_path / LABELS_FILE).write_text('{"image": "photos/a.png"}\n')
+    bad = subprocess.run([sys.executable, "-m", "model.data.folder", str(tmp_path)], capture_output=True, text=True,
+                         cwd=REPO)
+    assert bad.returncode == 1 and "line 1: missing field 'prompt'" in bad.stdout
