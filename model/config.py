@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from .data.sources import DataConfig
 from .networks import ModelConfig
 
 GRASP_DRAWS = ("coupled", "selective", "uniform")
@@ -25,7 +26,9 @@ class TrainConfig:
     beta_min: float = 1e-4
     beta_max: float = 0.02
     sigma_data: float = 0.5
-    # data: a packed synthetic training set, and a validation set of other seeds
+    # the data source (``data.source``, ``data.root``, ...: model/data/sources.py); the
+    # synthetic source's own keys follow: a packed training set, a validation set of other seeds
+    data: DataConfig = field(default_factory=DataConfig)
     train_samples: int = 160_000
     train_seed: int = 0
     val_samples: int = 1000  # also the set the time points are tuned on
@@ -87,15 +90,17 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         d = dict(d)
         model = ModelConfig(**d.pop("model", {}))
+        data = DataConfig(**d.pop("data", {}))  # weights from before data sources: synthetic
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
         if "tune_steps" in d:
             d["tune_steps"] = tuple(d["tune_steps"])
-        return cls(model=model, **d).checked()
+        return cls(model=model, data=data, **d).checked()
 
     def checked(self) -> "TrainConfig":
+        self.data.checked()
         if self.grasp_draw not in GRASP_DRAWS:
             raise ValueError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
         return self

@@ -49,3 +49,14 @@ def anchor_of(vectors: np.ndarray) -> np.ndarray:
 def model_image(image: np.ndarray, input_size: int) -> np.ndarray:
     """The (S, S, 3) uint8 model-input image of an RGB image, letterboxed on grey."""
     return transform_for(image, input_size).apply(image, PAD_VALUE)
+
+
+def at_input_size(sample, input_size: int):
+    """The same ``Sample`` letterboxed to the model's input, its grasps carried along: what
+    the model sees of it, in an eighth of the memory. Success is unchanged by it (IoU and
+    angle do not change under a uniform scale and a shift), so validation and the export's
+    checks keep samples this way."""
+    from dataclasses import replace
+
+    tf = transform_for(sample.image, input_size)
+    return replace(sample, image=tf.apply(sample.image, PAD_VALUE), grasps=[tf.to_model(g) for g in sample.grasps], mask=None)

@@ -36,9 +36,8 @@ from torch import nn
 
 from core.manifest import sha256_of
 
-from . import trainset
+from . import export_samples, trainset
 from .config import RefitConfig, TrainConfig, apply_overrides
-from .data.synthetic import SyntheticDataset
 from .losses import head_losses, mean_is_grasp
 from .networks import LLGD
 from .predict import Predictor
@@ -102,9 +101,10 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     cfg = TrainConfig.from_dict(record["train_config"])
     digest = sha256_of(Path(rcfg.checkpoint))
     text = TextFeatures()
-    # the stage-1 run's packed set (built again from its seed if this machine lacks it)
-    data = trainset.load(trainset.build(Path(cfg.cache_dir), "train", cfg.train_seed, cfg.train_samples,
-                                        cfg.model.input_size, cfg.data_workers, text, log))
+    # the stage-1 run's packed set of its own source (packed again if this machine lacks it),
+    # and its validation samples: the time points are tuned on the same source
+    name, source, validation = trainset.training_source(cfg)
+    data = trainset.load(trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text, log))
     rows = np.flatnonzero(data.present & (data.counts > 0))
     y_all, uniform_all = load_conditions(run, digest, model, data, rows, cfg.model.input_size, log)
     log(f"refit: {len(rows)} frozen conditions of {rcfg.checkpoint} ({record.get('steps', '?')} steps), "
@@ -114,7 +114,8 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     y_all, uniform_all = torch.from_numpy(y_all), torch.from_numpy(uniform_all)
     grasps_all = torch.from_numpy(data.grasps[rows])
     masks_all = torch.from_numpy(np.arange(data.grasps.shape[1]) < data.counts[rows][:, None])
-    val_samples = list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed))
+    val_samples = validation()
+    export_samples.write(run, source, val_samples, cfg.model.input_size, log)
 
     model.requires_grad_(False)
     params = list(heads(model).requires_grad_(True).parameters())

@@ -32,9 +32,9 @@ from core.grasp import is_success
 from core.sampler import default_time_points
 from core.schedule import NoiseSchedule
 
-from . import trainset
+from . import export_samples, trainset
 from .config import TrainConfig, load_config
-from .data.synthetic import SyntheticDataset
+from .data.sources import describe
 from .data.synthetic.prompts import named_part
 from .losses import Batch, objective_losses
 from .networks import LLGD, ModelConfig
@@ -264,7 +264,7 @@ def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[s
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Train LLGD on the synthetic dataset.")
+    parser = argparse.ArgumentParser(description="Train LLGD on a data source (data.source: synthetic by default).")
     parser.add_argument("--config", help="JSON file with TrainConfig fields")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     parser.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
@@ -296,15 +296,19 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     rng = np.random.default_rng([cfg.seed, rank])
 
     text = TextFeatures()
+    name, source, validation = trainset.training_source(cfg)
+    val_samples = validation() if main_rank else []
     if main_rank:
         (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-        trainset.build(Path(cfg.cache_dir), "train", cfg.train_seed, cfg.train_samples, cfg.model.input_size, cfg.data_workers, text, log)
+        log(f"data: {describe(cfg.data)}")
+        trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text, log)
+        export_samples.write(run, source, val_samples, cfg.model.input_size, log)
     if distributed:
         dist.barrier()
-    folder = Path(cfg.cache_dir) / trainset.folder_name("train", cfg.train_seed, cfg.train_samples, cfg.model.input_size)
+    folder = Path(cfg.cache_dir) / name
     data = trainset.load(folder)
-    log(f"training set: {len(data)} samples, {len(data.prompts)} distinct prompts, {folder}")
-    val_samples = list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed)) if main_rank else []
+    log(f"training set: {len(data)} samples, {len(data.prompts)} distinct prompts, {folder}; "
+        f"validation: {len(val_samples)} samples")
 
     draw_p = draw_probabilities(data, cfg.part_balance)
     model = LLGD(cfg.model, schedule_of(cfg), cfg.objective)

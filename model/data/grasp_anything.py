@@ -129,7 +129,7 @@ def load_split_keys(version: str, split: str, splits_dir: str | os.PathLike[str]
     return frozenset(split_order(version, split, splits_dir))
 
 
-def test_keys(version: str, splits_dir: str | os.PathLike[str] | None = None) -> frozenset[str]:
+def held_out_keys(version: str, splits_dir: str | os.PathLike[str] | None = None) -> frozenset[str]:
     """Every key of the release's test lists: what ``split="all"`` leaves out."""
     return frozenset().union(*(load_split_keys(version, s, splits_dir) for s in _SPLITS[version] if s.startswith("test")))
 
@@ -294,7 +294,7 @@ class GraspAnythingDataset:
         self.version = layout.version
         self.split = split
         if split == ALL:
-            order, excluded = None, test_keys(self.version, splits_dir)
+            order, excluded = None, held_out_keys(self.version, splits_dir)
         else:  # ValueError listing the valid splits
             order, excluded = split_order(self.version, split, splits_dir), frozenset()
         self.left_out: dict[str, int] = {}  # why label files of the split were skipped: count

@@ -34,17 +34,21 @@ def weights(tmp_path_factory):
 def test_evaluation_json(weights, tmp_path):
     out = tmp_path / "eval.json"
     main(["--checkpoint", str(weights["consistency"]), "--regression", str(weights["regression"]),
-          "--json", str(out), "--samples", "30"])
+          "--json", str(out), "--samples", "30", "--full"])
     result = json.loads(out.read_text())
+    assert result["data"].startswith("synthetic")  # the checkpoint's own source
     rows = {(r["sampler"], r["steps"], r["split"]): r for r in result["rows"]}
     for split in ("test_seen", "test_unseen"):
         n_present = sum(s.present for s in SyntheticDataset(split, 30))
         for steps in CONSISTENCY_STEPS:
             assert rows[("consistency", steps, split)]["n"] == n_present
+            assert rows[("consistency", steps, split)]["left_out"] == {"target absent": 30 - n_present}
         for steps in ODE_STEPS:
             assert 0 <= rows[("ode", steps, split)]["success"] <= 1
         assert rows[("regression", None, split)]["n"] == n_present
-        assert rows[("consistency-swapped", 3, split)]["n"] < n_present  # one-object scenes left out
+        swap = rows[("consistency-swapped", 3, split)]
+        assert swap["n"] < n_present  # one-object scenes left out, and counted
+        assert swap["n"] + swap["left_out"]["no other object in the image"] == n_present
         assert rows[("consistency-merged", 3, split)]["n"] == n_present
         assert rows[("consistency", 3, split)]["latency_ms"] > 0
     assert {r["split"] for r in result["presence"]} == {"test_seen", "test_unseen"}

@@ -1,0 +1,176 @@
+"""Every data source behind one interface: ``data.source`` names a reader, and training,
+evaluation and export ask this module, never which source they have.
+
+A reader (one module per source under ``model/data/``) is an indexable of ``Sample``s of
+one split with a ``keys`` list (the split key of each sample, in index order). Adding a
+source is one new module and one line in ``SOURCES``.
+
+    data.source           synthetic (default), grasp-anything, grasp-anything++, cornell, jacquard, folder
+    data.root             the dataset's folder (Grasp-Anything: the one holding image/)
+    data.annotations_root annotations kept apart from the images (Grasp-Anything++ as released)
+    data.splits_dir       split lists of one's own (<split>.txt, one key a line) instead of the shipped ones
+    data.train            official (the source's train split) or all (every key in no test list)
+    data.val_split        "" (min(VAL_MAX, VAL_FRACTION) of the training keys by key hash,
+                          taken out of training) or the name of a split list in data.splits_dir
+    data.prompt           the prompt of every sample of a source without language (cornell, jacquard)
+
+The synthetic source keeps its own keys (``train_samples``, ``train_seed``, ``val_samples``,
+``val_seed`` in the training config): its scenes are drawn, not read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from .common import DEFAULT_PROMPT
+from .sample import Sample
+
+SYNTHETIC = "synthetic"
+VAL_MAX = 1000  # validation keys at most ...
+VAL_FRACTION = 0.05  # ... and at most this share of the training keys
+
+
+@dataclass
+class DataConfig:
+    source: str = SYNTHETIC
+    root: str = ""
+    annotations_root: str = ""
+    splits_dir: str = ""
+    train: str = "official"
+    val_split: str = ""
+    prompt: str = DEFAULT_PROMPT
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def checked(self) -> "DataConfig":
+        if self.source not in SOURCES:
+            raise ValueError(f"data.source must be one of {', '.join(SOURCES)}, got {self.source!r}")
+        if self.train not in ("official", "all"):
+            raise ValueError(f"data.train must be 'official' or 'all', got {self.train!r}")
+        if self.source != SYNTHETIC:
+            if not self.root:
+                raise ValueError(f"data.source={self.source} needs data.root, the dataset's folder")
+            for key in ("root", "annotations_root", "splits_dir"):
+                path = getattr(self, key)
+                if path and not Path(path).is_dir():
+                    raise ValueError(f"data.{key}: {path} is not a folder")
+        if self.train == "all" and self.source not in ("grasp-anything", "grasp-anything++"):
+            raise ValueError("data.train=all applies to grasp-anything and grasp-anything++ only")
+        return self
+
+
+@dataclass(frozen=True)
+class Source:
+    open: Callable[[DataConfig, str], Any]  # (config, split) -> reader
+    test_splits: tuple[str, ...]
+    train_split: str = "train"
+
+
+def _grasp_anything(version: str) -> Callable[[DataConfig, str], Any]:
+    def open_split(data: DataConfig, split: str):
+        from .grasp_anything import GraspAnythingDataset
+
+        # part of the public test release lacks its instruction files: skipped and counted
+        return GraspAnythingDataset(data.root, split, annotations_root=data.annotations_root or None, version=version,
+                                    on_missing="skip", splits_dir=data.splits_dir or None)
+    return open_split
+
+
+def _cornell(data: DataConfig, split: str):
+    from .cornell import CornellDataset
+
+    return CornellDataset(data.root, split, splits_dir=data.splits_dir or None, prompt=data.prompt)
+
+
+def _jacquard(data: DataConfig, split: str):
+    from .jacquard import JacquardDataset
+
+    return JacquardDataset(data.root, split, splits_dir=data.splits_dir or None, prompt=data.prompt)
+
+
+def _folder(data: DataConfig, split: str):
+    from .folder import FolderDataset
+
+    return FolderDataset(data.root, split, splits_dir=data.splits_dir or None)
+
+
+def _synthetic(data: DataConfig, split: str):
+    from .synthetic import SyntheticDataset
+
+    return SyntheticDataset(split)
+
+
+SOURCES: dict[str, Source] = {
+    SYNTHETIC: Source(_synthetic, ("test_seen", "test_unseen")),
+    "grasp-anything": Source(_grasp_anything("grasp-anything"), ("test_seen", "test_unseen")),
+    "grasp-anything++": Source(_grasp_anything("grasp-anything++"), ("test_seen", "test_unseen")),
+    "cornell": Source(_cornell, ("test",)),
+    "jacquard": Source(_jacquard, ("test",)),
+    "folder": Source(_folder, ("test",)),
+}
+
+
+def evaluation_splits(data: DataConfig) -> tuple[str, ...]:
+    return SOURCES[data.source].test_splits
+
+
+def open_split(data: DataConfig, split: str):
+    """The reader of one split of the configured source."""
+    return SOURCES[data.checked().source].open(data, split)
+
+
+class Subset:
+    """Some samples of a reader, by index, with their keys."""
+
+    def __init__(self, reader, indices: Sequence[int]) -> None:
+        self.reader, self.indices = reader, list(indices)
+        keys = reader.keys
+        self.keys = [keys[i] for i in self.indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> Sample:
+        return self.reader[self.indices[i]]
+
+
+def validation_keys(keys: Sequence[str]) -> set[str]:
+    """min(VAL_MAX, VAL_FRACTION of them, at least 1) of the distinct ``keys``, those whose
+    sha256 sorts first: fixed by the keys alone, not by their order or Python's hash seed."""
+    distinct = sorted(set(keys), key=lambda k: hashlib.sha256(k.encode()).hexdigest())
+    if len(distinct) < 2:
+        raise ValueError(f"the training split has {len(distinct)} key(s): at least 2 are needed, one to validate on")
+    return set(distinct[: max(1, min(VAL_MAX, int(VAL_FRACTION * len(distinct))))])
+
+
+def train_and_validation(data: DataConfig) -> tuple[Subset, Subset]:
+    """The training samples and the validation samples of a real source: the validation keys
+    are ``data.val_split``'s list, or else chosen from the training keys by
+    :func:`validation_keys`; either way they are left out of training."""
+    source = SOURCES[data.checked().source]
+    reader = source.open(data, "all" if data.train == "all" else source.train_split)
+    keys = reader.keys
+    if data.val_split:
+        val_reader = source.open(data, data.val_split)
+        held = set(val_reader.keys)
+        val = Subset(val_reader, range(len(val_reader)))
+        train = Subset(reader, [i for i, k in enumerate(keys) if k not in held])
+    else:
+        held = validation_keys(keys)
+        val = Subset(reader, [i for i, k in enumerate(keys) if k in held])
+        train = Subset(reader, [i for i, k in enumerate(keys) if k not in held])
+    if not len(train):
+        raise ValueError(f"{data.source} at {data.root}: no training sample is left once the validation keys are out")
+    return train, val
+
+
+def describe(data: DataConfig) -> str:
+    """One line naming the data, for the manifest and the logs."""
+    if data.source == SYNTHETIC:
+        return "synthetic-v1 (model/data/synthetic)"
+    where = Path(data.root).name + (f" + {Path(data.annotations_root).name}" if data.annotations_root else "")
+    return f"{data.source} ({where}, train={data.train}{', own splits' if data.splits_dir else ''})"

@@ -1,0 +1,71 @@
+"""The few hundred samples of a run's own source that the export checks its bundle on, kept
+in the run's folder so that ``python -m export`` needs the run folder and nothing else (a
+Docker build exports without the dataset).
+
+``<run>/export-samples/`` holds two folder datasets (``model/data/folder.py``) at the model's
+input size: ``check/``, validation samples with the target present (never trained on:
+parity and the int8 check), and ``calibration/``, training samples (static int8
+calibration). Two folders, not two splits of one: a validation object's image may also
+show a training object (Grasp-Anything's keys are objects).
+``model.train`` and ``model.refit`` write it. The synthetic source draws its scenes rather
+than reading them, so for a synthetic run without the folder (the committed default model,
+trained before it existed) the export draws the same samples again (:func:`chosen`).
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+from .data.folder import LABELS_FILE, FolderDataset, write_folder
+from .pipeline import at_input_size
+
+FOLDER = "export-samples"
+CHECK_SAMPLES = 1000  # validation samples, target present: parity and the int8 check (a point of success is ~10 of them)
+CALIBRATION_SAMPLES = 64  # training samples whose activations set the static int8 ranges
+SPLIT = "test"  # every line of both folders
+
+
+def chosen(train, val_samples: list, input_size: int) -> tuple[list, list]:
+    """(check samples, calibration samples): up to CHECK_SAMPLES validation samples with the
+    target present and the first CALIBRATION_SAMPLES training samples, at the model's input
+    size."""
+    check = [replace(at_input_size(s, input_size), meta={}) for s in val_samples if s.present][:CHECK_SAMPLES]
+    calibration = [replace(at_input_size(train[i], input_size), meta={"present": train[i].present})
+                   for i in range(min(CALIBRATION_SAMPLES, len(train)))]
+    if not check:
+        raise ValueError("no validation sample has its target present: the export could not check the bundle")
+    return check, calibration
+
+
+def write(run: Path, train, val_samples: list, input_size: int, log=print) -> Path:
+    """Store :func:`chosen` of the run's source in ``run/export-samples``."""
+    check, calibration = chosen(train, val_samples, input_size)
+    out = Path(run) / FOLDER
+    if out.exists():
+        shutil.rmtree(out)
+    for name, samples in (("check", check), ("calibration", calibration)):
+        write_folder(out / name, samples, split_of=lambda s: SPLIT)
+    log(f"export samples: {len(check)} validation and {len(calibration)} training samples in {out}")
+    return out
+
+
+def read(model_dir: Path, train_config: dict) -> tuple[list, list]:
+    """(check samples, calibration samples) of the ``model.pt`` in ``model_dir``, whose
+    record's ``train_config`` is given: the stored ones, or a synthetic run's drawn again."""
+    from .config import TrainConfig
+    from .data.sources import SYNTHETIC
+    from .trainset import training_source
+
+    folder = Path(model_dir) / FOLDER
+    if (folder / "calibration" / LABELS_FILE).exists():  # written last
+        return list(FolderDataset(folder / "check", SPLIT)), list(FolderDataset(folder / "calibration", SPLIT))
+    cfg = TrainConfig.from_dict(train_config)
+    if cfg.data.source != SYNTHETIC:
+        raise FileNotFoundError(
+            f"{folder} is missing: model.train stores there the samples of its {cfg.data.source} data that the export "
+            "checks a bundle on; export the run folder model.train wrote, with export-samples/ beside model.pt"
+        )
+    _, source, validation = training_source(cfg)
+    return chosen(source, validation(), cfg.model.input_size)

@@ -1,0 +1,127 @@
+"""The data interface (model/data/sources.py) and the synthetic copies in real layouts
+(model/data/synthetic/copy.py): every source opens through one registry, the validation
+keys are fixed by the keys alone and left out of training, and a copy of synthetic scenes
+in the Grasp-Anything++ or folder layout reads and packs back to the same grasps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.grasp import as_array
+from model import trainset
+from model.config import TrainConfig, apply_overrides
+from model.data.folder import FolderDataset
+from model.data.grasp_anything import GraspAnythingDataset
+from model.data.sources import SOURCES, VAL_MAX, DataConfig, evaluation_splits, open_split, train_and_validation, validation_keys
+from model.data.synthetic import SyntheticDataset
+from model.data.synthetic.copy import at_release_size
+from model.data.synthetic.copy import main as copy_main
+
+TRAIN, VAL, TEST = 24, 6, 6
+
+
+@pytest.fixture(scope="module")
+def ga_copy(tmp_path_factory):
+    out = tmp_path_factory.mktemp("copies") / "ga"
+    copy_main(["--layout", "grasp-anything++", "--out", str(out), "--train", str(TRAIN), "--val", str(VAL),
+               "--test", str(TEST), "--workers", "1"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def folder_copy(tmp_path_factory):
+    out = tmp_path_factory.mktemp("copies") / "folder"
+    copy_main(["--layout", "folder", "--out", str(out), "--train", str(TRAIN), "--val", str(VAL),
+               "--test", str(TEST), "--workers", "1"])
+    return out
+
+
+def ga_config(root) -> DataConfig:
+    return DataConfig(source="grasp-anything++", root=str(root / "images"), annotations_root=str(root / "annotations"),
+                      splits_dir=str(root / "splits"), val_split="val")
+
+
+def _same_grasps(a, b) -> None:
+    np.testing.assert_allclose(as_array(a), as_array(b), atol=1e-4)
+
+
+def test_every_source_is_registered_with_its_test_splits():
+    assert set(SOURCES) == {"synthetic", "grasp-anything", "grasp-anything++", "cornell", "jacquard", "folder"}
+    assert evaluation_splits(DataConfig()) == ("test_seen", "test_unseen")
+    assert evaluation_splits(DataConfig(source="cornell", root=".")) == ("test",)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["data.source=imagenet"], "data.source must be one of"),
+    (["data.source=cornell"], "needs data.root"),
+    (["data.source=folder", "data.root=/nonexistent/photos"], "is not a folder"),
+    (["data.source=folder", "data.root=.", "data.train=all"], "grasp-anything"),
+])
+def test_bad_data_keys_say_what_is_wrong(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        apply_overrides(TrainConfig(), overrides).checked()
+
+
+def test_validation_keys_are_fixed_by_the_keys_alone():
+    keys = [f"scene{i}" for i in range(400)]
+    chosen = validation_keys(keys)
+    assert len(chosen) == 20  # 5 %
+    assert validation_keys(list(reversed(keys)) + keys[:50]) == chosen  # order and repeats do not matter
+    assert len(validation_keys([f"k{i}" for i in range(100_000)])) == VAL_MAX
+    assert len(validation_keys(["a", "b"])) == 1
+    with pytest.raises(ValueError, match="at least 2"):
+        validation_keys(["only"])
+
+
+def test_the_grasp_anything_copy_reads_back_the_synthetic_scenes(ga_copy):
+    data = ga_config(ga_copy)
+    train, val = train_and_validation(data)
+    scenes = [at_release_size(s) for s in SyntheticDataset("train", TRAIN, seed=0) if s.present]
+    assert len(train) == len(scenes) and not set(train.keys) & set(val.keys)
+    for got, want in zip(train, scenes):  # the synthetic index order, kept
+        assert got.image.shape == (416, 416, 3) and got.prompt == want.prompt
+        assert got.meta["part"] == (want.meta["part"] or "whole")
+        _same_grasps(got.grasps, want.grasps)
+    assert len(val) == sum(s.present for s in SyntheticDataset("train", VAL, seed=7_000_001))
+    for split in ("test_seen", "test_unseen"):
+        assert len(open_split(data, split)) == sum(s.present for s in SyntheticDataset(split, TEST))
+    # without a validation list, the validation keys come out of the training keys
+    train2, val2 = train_and_validation(DataConfig(**{**data.to_dict(), "val_split": ""}))
+    assert len(train2) + len(val2) == len(train) and set(val2.keys) == validation_keys(train.keys)
+
+
+def test_the_copy_packs_to_the_synthetic_source_s_grasps(ga_copy, tmp_path):
+    cfg = apply_overrides(TrainConfig(), ["model.input_size=64", f"train_samples={TRAIN}", "data_workers=1"])
+    cfg.data = ga_config(ga_copy)
+    name, source, _ = trainset.training_source(cfg)
+    from model.text import TextFeatures
+
+    text = TextFeatures()
+    packed = trainset.load(trainset.build(tmp_path, name, source, 64, 1, text, log=lambda m: None))
+    cfg.data = DataConfig()
+    name, source, _ = trainset.training_source(cfg)
+    reference = trainset.load(trainset.build(tmp_path, name, source, 64, 1, text, log=lambda m: None))
+    rows = np.flatnonzero(reference.present)  # the copy holds the present targets only
+    assert len(packed) == len(rows) and packed.present.all()
+    np.testing.assert_array_equal(packed.counts, reference.counts[rows])
+    np.testing.assert_allclose(packed.grasps, reference.grasps[rows], atol=2e-4)  # float32 labels at 416 px
+    assert [packed.prompts[i] for i in packed.prompt_ids] == [reference.prompts[reference.prompt_ids[r]] for r in rows]
+    # the images differ by the scaling and the JPEG only
+    diff = np.abs(packed.images.astype(int) - reference.images[rows].astype(int)).mean()
+    assert diff < 4, diff
+
+
+def test_the_folder_copy_reads_back_with_its_absent_targets(folder_copy):
+    train = FolderDataset(folder_copy, "train")
+    scenes = [at_release_size(s) for s in SyntheticDataset("train", TRAIN, seed=0)]
+    scenes += [at_release_size(s) for s in SyntheticDataset("train", VAL, seed=7_000_001)]
+    assert len(train) == len(scenes)
+    for got, want in zip(train, scenes):
+        assert got.prompt == want.prompt and got.present == want.present
+        _same_grasps(got.grasps, want.grasps)
+    test = FolderDataset(folder_copy, "test")
+    assert len(test) == TEST and [s.prompt for s in test] == [s.prompt for s in SyntheticDataset("test_unseen", TEST)]
+    data = DataConfig(source="folder", root=str(folder_copy), splits_dir=str(folder_copy / "splits"), val_split="val")
+    t, v = train_and_validation(data)
+    assert (len(t), len(v)) == (TRAIN, VAL)
