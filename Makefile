@@ -18,6 +18,9 @@ REGRESSION_DIR ?= models/regression
 BUNDLE_DIR ?= bundles/default
 TRAIN_ARGS ?=
 REFIT_ARGS ?=
+# the data source for make model and make evaluate (docs/real-data.md), e.g.
+# DATA_ARGS="--set data.source=folder --set data.root=photos"; the refit and the export take the run's own
+DATA_ARGS ?=
 
 .PHONY: help install test sheet bench bench-data bench-http lock clean model evaluate bundle serve
 .PHONY: browser
@@ -72,11 +75,11 @@ bench-data: install
 # stage 1 trains everything jointly into RUN_DIR; stage 2 (model.refit) trains the heads on
 # the frozen encoder's conditions into RUN_DIR/refit, whose model.pt is the result
 model: install
-	$(PY) -m model.train --set run_dir=$(RUN_DIR) $(TRAIN_ARGS)
+	$(PY) -m model.train --set run_dir=$(RUN_DIR) $(DATA_ARGS) $(TRAIN_ARGS)
 	$(PY) -m model.refit --set checkpoint=$(RUN_DIR)/model.pt --set run_dir=$(RUN_DIR)/refit $(REFIT_ARGS)
 
 evaluate: install
-	$(PY) -m model.evaluate --checkpoint $(MODEL_DIR)/model.pt --json $(EVAL_JSON) \
+	$(PY) -m model.evaluate --checkpoint $(MODEL_DIR)/model.pt --json $(EVAL_JSON) --full $(DATA_ARGS) \
 		$(if $(wildcard $(REGRESSION_DIR)/model.pt),--regression $(REGRESSION_DIR)/model.pt)
 
 bench-http: install $(BUNDLE_DIR)/manifest.json

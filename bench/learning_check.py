@@ -1,0 +1,71 @@
+"""Does the real-data path learn like the synthetic one? The same synthetic scenes, trained
+once through the synthetic source and once through a copy in a real layout, at one budget
+and seed, then scored on the synthetic test splits over 4 noise seeds (``model.compare``).
+
+    .venv/bin/python -m bench.learning_check                                # Grasp-Anything++, 40,000 scenes, 1,200 steps
+    .venv/bin/python -m bench.learning_check --layout folder --scenes 10000 --steps 400   # the shorter folder check
+
+Each stage is skipped when its output exists, so an interrupted check goes on where it
+stopped (training resumes from its checkpoint). Everything goes under ``--runs``
+(``runs/learning-check``): the copy, both runs, their logs and ``compare.txt``. About 50
+minutes a training run of 1,200 steps on 2 idle AVX2 cores; run it on an otherwise idle
+machine (another job sharing the cores slows a step several-fold).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+PY = sys.executable
+VAL_SEED = 7_000_001  # TrainConfig.val_seed: the copy's val.txt holds the synthetic source's validation scenes
+
+
+def _run(args: list[str], log: Path) -> None:
+    print(f"$ {' '.join(args)}  (log: {log})", flush=True)
+    with open(log, "a") as f:
+        subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, check=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--layout", choices=("grasp-anything++", "folder"), default="grasp-anything++")
+    parser.add_argument("--scenes", type=int, default=40_000, help="training scenes (the synthetic train_samples)")
+    parser.add_argument("--steps", type=int, default=1200, help="training steps of each run")
+    parser.add_argument("--seeds", type=int, default=4, help="noise seeds of model.compare")
+    parser.add_argument("--runs", type=Path, default=Path("runs/learning-check"))
+    parser.add_argument("--threads", type=int, default=0, help="torch threads a run (0: torch's default)")
+    args = parser.parse_args(argv)
+    runs = args.runs
+    runs.mkdir(parents=True, exist_ok=True)
+    copy = runs / f"copy-{args.layout}-{args.scenes}"
+    if not (copy / "splits" / "test_unseen.txt").exists() and not (copy / "splits" / "test.txt").exists():
+        if copy.exists():
+            sys.exit(f"{copy} is a half-written copy: remove it and run again")
+        _run([PY, "-m", "model.data.synthetic.copy", "--layout", args.layout, "--out", str(copy),
+              "--train", str(args.scenes), "--val-seed", str(VAL_SEED)], runs / "copy.log")
+    budget = [f"train_samples={args.scenes}", f"max_steps={args.steps}", "max_minutes=100000",
+              "eval_every_minutes=100000", f"threads={args.threads}"]
+    if args.layout == "folder":
+        source = ["data.source=folder", f"data.root={copy}"]
+    else:
+        source = ["data.source=grasp-anything++", f"data.root={copy / 'images'}", f"data.annotations_root={copy / 'annotations'}"]
+    source += [f"data.splits_dir={copy / 'splits'}", "data.val_split=val"]
+    arms = {"synthetic": [], args.layout: source}
+    weights = []
+    for name, extra in arms.items():
+        run = runs / f"{name}-{args.scenes}-{args.steps}"
+        weights.append(str(run / "model.pt"))
+        if (run / "model.pt").exists():
+            continue
+        sets = [a for kv in budget + extra + [f"run_dir={run}"] for a in ("--set", kv)]
+        _run([PY, "-m", "model.train", *sets, "--resume"], runs / f"{run.name}.log")
+    out = runs / f"compare-{args.layout}-{args.scenes}-{args.steps}.txt"
+    _run([PY, "-m", "model.compare", *weights, "--seeds", str(args.seeds)], out)
+    print(out.read_text())
+
+
+if __name__ == "__main__":
+    main()
