@@ -23,7 +23,7 @@ PY = sys.executable
 VAL_SEED = 7_000_001  # TrainConfig.val_seed: the copy's val.txt holds the synthetic source's validation scenes
 
 
-def _run(args: list[str], log: Path) -> None:
+def _run(args: list[str], log: Path) -> None:  # appends the command's output to ``log``
     print(f"$ {' '.join(args)}  (log: {log})", flush=True)
     with open(log, "a") as f:
         subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, check=True)
@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=4, help="noise seeds of model.compare")
     parser.add_argument("--runs", type=Path, default=Path("runs/learning-check"))
     parser.add_argument("--threads", type=int, default=0, help="torch threads a run (0: torch's default)")
+    parser.add_argument("--log-every", type=int, default=50, help="steps between the logged losses compared below")
     args = parser.parse_args(argv)
     runs = args.runs
     runs.mkdir(parents=True, exist_ok=True)
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
         _run([PY, "-m", "model.data.synthetic.copy", "--layout", args.layout, "--out", str(copy),
               "--train", str(args.scenes), "--val-seed", str(VAL_SEED)], runs / "copy.log")
     budget = [f"train_samples={args.scenes}", f"max_steps={args.steps}", "max_minutes=100000",
-              "eval_every_minutes=100000", f"threads={args.threads}"]
+              "eval_every_minutes=100000", f"threads={args.threads}", f"log_every={args.log_every}"]
     if args.layout == "folder":
         source = ["data.source=folder", f"data.root={copy}"]
     else:
@@ -63,8 +64,34 @@ def main(argv: list[str] | None = None) -> None:
         sets = [a for kv in budget + extra + [f"run_dir={run}"] for a in ("--set", kv)]
         _run([PY, "-m", "model.train", *sets, "--resume"], runs / f"{run.name}.log")
     out = runs / f"compare-{args.layout}-{args.scenes}-{args.steps}.txt"
+    out.write_text(loss_table(*(Path(w).parent / "log.jsonl" for w in weights)))
     _run([PY, "-m", "model.compare", *weights, "--seeds", str(args.seeds)], out)
     print(out.read_text())
+
+
+def loss_table(reference: Path, other: Path) -> str:
+    """The two runs' logged losses side by side (each the loss of that step's batch), and
+    their mean relative difference. The folder copy keeps every synthetic
+    sample in order, so both runs draw the same batches and differ only by the images'
+    scaling and JPEG; a Grasp-Anything++ copy lacks the absent targets, so its draws differ."""
+    import json
+
+    def rows(path: Path) -> dict[int, dict]:
+        return {r["step"]: r for r in map(json.loads, path.read_text().splitlines()) if r.get("kind") == "train"}
+
+    a, b = rows(reference), rows(other)
+    keys = ("score", "consistency", "detection", "grounding", "presence")
+    lines = [f"step  " + "  ".join(f"{k:>23s}" for k in keys)]
+    diffs = {k: [] for k in keys}
+    for step in sorted(set(a) & set(b)):
+        cells = []
+        for k in keys:
+            if k in a[step] and k in b[step]:
+                cells.append(f"{a[step][k]:10.4f} / {b[step][k]:10.4f}")
+                diffs[k].append(abs(b[step][k] - a[step][k]) / max(abs(a[step][k]), 1e-8))
+        lines.append(f"{step:5d} " + "  ".join(f"{c:>23s}" for c in cells))
+    lines.append("mean relative difference: " + ", ".join(f"{k} {sum(v) / len(v):.3f}" for k, v in diffs.items() if v))
+    return f"losses, {reference.parent.name} / {other.parent.name}:\n" + "\n".join(lines) + "\n\n"
 
 
 if __name__ == "__main__":

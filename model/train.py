@@ -1,5 +1,6 @@
 """Train LLGD: the condition encoder, the score network and the consistency model jointly
-(or the direct-regression baseline), on a packed synthetic training set.
+(or the direct-regression baseline), on the packed training set of a data source
+(``data.source``: synthetic by default; model/data/sources.py and docs/real-data.md).
 
     python -m model.train --set run_dir=runs/default                    # one process
     torchrun --nproc_per_node 2 -m model.train --set run_dir=runs/ddp    # DDP (gloo on CPU, nccl on GPU)
@@ -7,7 +8,8 @@
 
 Writes to ``run_dir``: ``config.json``, ``log.jsonl`` (losses, throughput, validation),
 ``checkpoint.pt`` (everything needed to resume), ``model.pt`` (the EMA weights with their
-config and tuned time points: what evaluation and export read) and ``curves.png``.
+config and tuned time points: what evaluation and export read), ``curves.png`` and
+``export-samples/`` (the samples export checks its bundle on: model/export_samples.py).
 """
 
 from __future__ import annotations
