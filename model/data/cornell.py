@@ -28,7 +28,6 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 from core.grasp import Grasp, grasp_from_corners
 from model.data.common import (
@@ -45,7 +44,7 @@ from model.data.common import (
     tail_split,
 )
 from model.data.grasp_anything import DatasetLayoutError
-from model.data.sample import Sample
+from model.data.sample import Reader, Sample
 
 SOURCE = "cornell"
 _CPOS = re.compile(r"^(pcd\d+)cpos\.txt$")
@@ -89,7 +88,7 @@ def read_cpos(path: str | os.PathLike[str]) -> tuple[list[Grasp], int]:
     return grasps, skipped
 
 
-class CornellDataset:
+class CornellDataset(Reader):
     """The Cornell samples of one split (``train`` / ``test``, or any name with a list in
     ``splits_dir``), as ``Sample`` objects with the prompt template ``prompt``."""
 
@@ -173,23 +172,8 @@ class CornellDataset:
 
     # -- access
 
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def __iter__(self) -> Iterator[Sample]:
-        for i in range(len(self)):
-            yield self[i]
-
-    @property
-    def keys(self) -> list[str]:
-        """The split key (``pcdXXXX``) of each sample, in index order."""
-        return [it.key for it in self._items]
-
-    def __getitem__(self, index: int) -> Sample:
-        n = len(self._items)
-        if not -n <= index < n:
-            raise IndexError(f"index {index} out of range for {self!r} with {n} samples")
-        item = self._items[index]
+    def _sample(self, item: _Item) -> Sample:
+        # Keys (Reader.keys): the split key (``pcdXXXX``) of each sample, in index order.
         meta = {
             "dataset": SOURCE,
             "key": item.key,

@@ -43,7 +43,7 @@ import posixpath
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable
 
 import cv2
 import numpy as np
@@ -60,7 +60,7 @@ from model.data.common import (
     scan,
 )
 from model.data.grasp_anything import DatasetLayoutError, v1_is_test_key
-from model.data.sample import Sample
+from model.data.sample import Reader, Sample
 
 SOURCE = "folder"
 LABELS_FILE = "labels.jsonl"
@@ -81,7 +81,7 @@ class _Line:
     split: str | None  # as the line gives it
 
 
-class FolderDataset:
+class FolderDataset(Reader):
     """The samples of one split of a ``labels.jsonl`` folder, as ``Sample`` objects.
 
     ``split``: ``train`` or ``test`` (any name with a list file when ``splits_dir`` is
@@ -149,23 +149,8 @@ class FolderDataset:
 
     # -- access
 
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def __iter__(self) -> Iterator[Sample]:
-        for i in range(len(self)):
-            yield self[i]
-
-    @property
-    def keys(self) -> list[str]:
-        """The split key (image path) of each sample, in index order (one per line)."""
-        return [l.key for l in self._items]
-
-    def __getitem__(self, index: int) -> Sample:
-        n = len(self._items)
-        if not -n <= index < n:
-            raise IndexError(f"index {index} out of range for {self!r} with {n} samples")
-        item = self._items[index]
+    def _sample(self, item: _Line) -> Sample:
+        # Keys (Reader.keys): the split key (image path) of each sample, in index order (one per line).
         image = read_rgb(self.root / item.key)
         mask = None
         if item.mask is not None:

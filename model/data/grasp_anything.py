@@ -30,14 +30,14 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
 
 from core.grasp import Grasp
 from model.data.safe_pickle import load_pickle
-from model.data.sample import Sample
+from model.data.sample import Reader, Sample
 
 V1 = "grasp-anything"
 V2 = "grasp-anything++"
@@ -264,7 +264,7 @@ class _Item:
 # --------------------------------------------------------------------------- dataset
 
 
-class GraspAnythingDataset:
+class GraspAnythingDataset(Reader):
     """Grasp-Anything / Grasp-Anything++ samples of one split, as ``Sample`` objects.
 
     ``root`` holds ``image/`` (and the annotation folders unless ``annotations_root`` is
@@ -430,23 +430,8 @@ class GraspAnythingDataset:
 
     # -- access
 
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def __iter__(self) -> Iterator[Sample]:
-        for i in range(len(self)):
-            yield self[i]
-
-    @property
-    def keys(self) -> list[str]:
-        """The split key of each sample, in index order (repeated for v2 parts)."""
-        return [it.key for it in self._items]
-
-    def __getitem__(self, index: int) -> Sample:
-        n = len(self._items)
-        if not -n <= index < n:
-            raise IndexError(f"index {index} out of range for {self!r} with {n} samples")
-        item = self._items[index]
+    def _sample(self, item: _Item) -> Sample:
+        # Keys (Reader.keys): the split key of each sample, in index order (repeated for v2 parts).
         image = _read_image(item.image)
         if self.version == V1:
             prompt = "grasp the " + _object_name(load_pickle(item.text), item.object_id, item.text)

@@ -34,7 +34,6 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 from core.grasp import Grasp
 from model.data.common import (
@@ -51,7 +50,7 @@ from model.data.common import (
     tail_split,
 )
 from model.data.grasp_anything import DatasetLayoutError
-from model.data.sample import Sample
+from model.data.sample import Reader, Sample
 
 SOURCE = "jacquard"
 _GRASPS = re.compile(r"^(\d+_.+)_grasps\.txt$")
@@ -91,7 +90,7 @@ def jacquard_lines_to_grasps(text: str, path: str | os.PathLike[str] = "<text>")
     return grasps
 
 
-class JacquardDataset:
+class JacquardDataset(Reader):
     """The Jacquard samples of one split (``train`` / ``test``, or any name with a list in
     ``splits_dir``), as ``Sample`` objects with the prompt template ``prompt``."""
 
@@ -173,23 +172,8 @@ class JacquardDataset:
 
     # -- access
 
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def __iter__(self) -> Iterator[Sample]:
-        for i in range(len(self)):
-            yield self[i]
-
-    @property
-    def keys(self) -> list[str]:
-        """The split key (``<k>_<hash>``) of each sample, in index order."""
-        return [it.key for it in self._items]
-
-    def __getitem__(self, index: int) -> Sample:
-        n = len(self._items)
-        if not -n <= index < n:
-            raise IndexError(f"index {index} out of range for {self!r} with {n} samples")
-        item = self._items[index]
+    def _sample(self, item: _Item) -> Sample:
+        # Keys (Reader.keys): the split key (``<k>_<hash>``) of each sample, in index order.
         label = item.path("grasps.txt")
         grasps = jacquard_lines_to_grasps(label.read_text(), label)
         if not grasps:

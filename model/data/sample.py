@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -45,3 +45,33 @@ class Sample:
     def present(self) -> bool:
         """Whether the prompt's target is in the image."""
         return bool(self.meta.get("present", True))
+
+
+class Reader:
+    """What every dataset reader shares: ``_items``, one entry per sample with its split
+    ``key``, read into a ``Sample`` by the subclass's ``_sample(item)``; the count, iteration,
+    the keys in index order (what validation keys are chosen by: model/data/sources.py) and
+    an index check. ``left_out`` counts, by reason, what the split had but cannot yield."""
+
+    _items: list
+    left_out: dict[str, int]
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __iter__(self) -> Iterator[Sample]:
+        return (self[i] for i in range(len(self)))
+
+    @property
+    def keys(self) -> list[str]:
+        """The split key of each sample, in index order (repeated where a key has several samples)."""
+        return [it.key for it in self._items]
+
+    def __getitem__(self, index: int) -> Sample:
+        n = len(self._items)
+        if not -n <= index < n:
+            raise IndexError(f"index {index} out of range for {self!r} with {n} samples")
+        return self._sample(self._items[index])
+
+    def _sample(self, item: Any) -> Sample:
+        raise NotImplementedError
