@@ -5,21 +5,40 @@
 #   docker build -t llgd:0.1.0 .
 #   docker run --rm -p 8000:8000 llgd:0.1.0
 #
-# tests/deploy/ proves the runtime stage without a Docker engine: a fresh venv with exactly
-# the packages this file's runtime stage installs serves the default bundle, and this file
-# is checked statically (hadolint and a parse of its stages).
+# `make image-test` builds this file for real without a Docker engine (buildah, from a
+# stand-in base) and runs the image's CMD; tests/deploy/ checks it statically (hadolint, a
+# parse of its stages), runs the build stage's export in a tree holding exactly what that
+# stage copies, and serves the default bundle from a venv with exactly the runtime's packages.
+
+# Where the packages come from. The defaults are the public ones, and the image built with
+# them is the one users get; behind a mirror or a proxy, pass your own with --build-arg:
+#   BASE_IMAGE           both stages' base (a python:3.11-slim from your registry)
+#   PIP_INDEX_URL        pip's index (default PyPI)
+#   PIP_EXTRA_INDEX_URL  more indexes, space-separated (default none)
+#   PIP_FIND_LINKS       folders or pages of wheels (default none)
+#   PIP_CERT             a CA bundle for a TLS-inspecting proxy (default: the base's own)
+#   TORCH_INDEX_URL      where the CPU torch wheel comes from (default PyTorch's CPU index)
+# pip reads the PIP_* ones from the environment, which is where a RUN sees an ARG; they
+# exist only while the build runs (no ENV), and a file they name has to be in the build
+# (docker build --build-context / a bind mount): nothing of it is written into the image.
+ARG BASE_IMAGE=python:3.11-slim
 
 # ---- stage 1: export models/default/model.pt to an ONNX bundle (torch, CPU build) ----
-FROM python:3.11-slim AS bundle
+FROM ${BASE_IMAGE} AS bundle
 
+ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG PIP_EXTRA_INDEX_URL
+ARG PIP_FIND_LINKS
+ARG PIP_CERT
 # The same pin as the Makefile's TORCH_PIN. From PyPI's default index torch would come
 # with the CUDA libraries (several GB); PyTorch's CPU index has the CPU-only wheel.
 ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
 WORKDIR /src
-RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu "torch==${TORCH_VERSION}"
+RUN pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
 
 # The core dependencies and the train extra, read from pyproject.toml (the one place they
 # are declared) before the sources are copied, so that a code change keeps this layer.
@@ -31,6 +50,11 @@ RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['p
 COPY core/ core/
 COPY model/ model/
 COPY export/ export/
+# The export checks the bundle it writes through the service's own loader
+# (export/parity.py loads it with service.runtime.Bundle), so that what passes here is what
+# the runtime serves: service/ is needed here too, though only the runtime stage runs it.
+# tests/deploy/test_build_stage.py runs the export in a tree of exactly these COPYs.
+COPY service/ service/
 COPY models/default/ models/default/
 # The export checks ONNX Runtime against torch on held-out samples and fails the build if
 # they disagree. As `make bundle`, it serves the int8 quantization where it holds on the
@@ -38,7 +62,12 @@ COPY models/default/ models/default/
 RUN python -m export --checkpoint models/default/model.pt --evaluation models/default/evaluation.json --out /out/bundle --quantize int8
 
 # ---- stage 2: the runtime, no torch, no compilers, no training code ----
-FROM python:3.11-slim AS runtime
+FROM ${BASE_IMAGE} AS runtime
+
+ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG PIP_EXTRA_INDEX_URL
+ARG PIP_FIND_LINKS
+ARG PIP_CERT
 
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \

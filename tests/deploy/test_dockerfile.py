@@ -42,7 +42,9 @@ def test_build_stage_takes_cpu_torch_and_exports_the_committed_model(build_stage
     installs = build_stage.pip_installs()
     torch_install = [args for args in installs if any(a.startswith("torch") for a in args)]
     assert torch_install, "the build stage installs no torch"
-    assert "https://download.pytorch.org/whl/cpu" in torch_install[0], torch_install[0]
+    index = torch_install[0][torch_install[0].index("--index-url") + 1]
+    assert index == "${TORCH_INDEX_URL}", torch_install[0]
+    assert build_stage.args()["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"
     # The pin is the Makefile's, so the image's bundle comes from the same torch as `make bundle`.
     pin = re.search(r"^TORCH_PIN \?= torch==(\S+)$", (ROOT / "Makefile").read_text(), re.M)
     assert pin
@@ -52,6 +54,22 @@ def test_build_stage_takes_cpu_torch_and_exports_the_committed_model(build_stage
     assert any("optional-dependencies']['train']" in r.args for r in build_stage.all("RUN"))
     export = [r.args for r in build_stage.all("RUN") if "-m export" in r.args]
     assert export and "--checkpoint models/default/model.pt" in export[0]
+
+
+def test_the_package_sources_are_build_arguments_with_public_defaults(stages):
+    """A user behind a mirror or a proxy passes them (`make image-test` passes this
+    machine's); built without any, the image is the public one: python:3.11-slim, PyPI."""
+    text = (ROOT / "Dockerfile").read_text()
+    assert re.search(r"^ARG BASE_IMAGE=python:3\.11-slim$", text, re.M)
+    assert all(re.fullmatch(r"\$\{BASE_IMAGE\}", line.split()[1])
+               for line in text.splitlines() if line.upper().startswith("FROM "))
+    for stage in stages:
+        args = stage.args()
+        assert args.get("PIP_INDEX_URL") == "https://pypi.org/simple", (stage.name, args)
+        for name in ("PIP_EXTRA_INDEX_URL", "PIP_FIND_LINKS", "PIP_CERT"):
+            assert name in args and args[name] is None, (stage.name, name, args)  # unset unless passed
+        # never kept in the image: a package source is the builder's business
+        assert not set(stage.env()) & set(args), (stage.name, set(stage.env()) & set(args))
 
 
 def test_runtime_stage_installs_only_the_serve_lock(runtime_stage):

@@ -11,18 +11,14 @@ and part of the normal suite: it is what keeps the Dockerfile honest here.
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import httpx
@@ -55,30 +51,13 @@ def _canonical(name: str) -> str:
     return name.strip().lower().replace("_", "-").replace(".", "-")
 
 
-@contextmanager
-def _built_once(tmp_path_factory, name: str) -> Iterator[tuple[Path, bool]]:
-    """(folder, build?) for a folder that all xdist workers of this run share: the first
-    builds it, the others wait for it and use it, so the venv and the export are made once
-    per run rather than once per worker."""
-    base = tmp_path_factory.getbasetemp()
-    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    path, done = root / name, root / f"{name}.done"
-    with open(root / f"{name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        build = not done.exists()
-        if build and path.exists():
-            shutil.rmtree(path)  # half built by a worker whose build failed
-        yield path, build
-        done.touch()  # not reached when the build failed: the next worker tries again
-
-
 @pytest.fixture(scope="module")
-def venv(tmp_path_factory, runtime_stage) -> Path:
+def venv(tmp_path_factory, runtime_stage, built_once) -> Path:
     """A fresh venv with the runtime stage's one pip install, run as the Dockerfile runs it."""
     tag = runtime_stage.base.split(":")[1].split("-")[0]
     assert f"{sys.version_info.major}.{sys.version_info.minor}" == tag, \
         f"this test runs Python {sys.version_info[:2]}, the image Python {tag}: the lock may not even install"
-    with _built_once(tmp_path_factory, "runtime-venv") as (path, build):
+    with built_once(tmp_path_factory, "runtime-venv") as (path, build):
         if build:
             subprocess.run([sys.executable, "-m", "venv", str(path)], check=True, timeout=300)
             (args,) = runtime_stage.pip_installs()
@@ -93,35 +72,25 @@ def venv(tmp_path_factory, runtime_stage) -> Path:
 
 
 @pytest.fixture(scope="module")
-def app_dir(tmp_path_factory, build_stage, runtime_stage) -> Path:
+def app_dir(tmp_path_factory, built_once, copy_context, build_tree, export_argv, isolated, runtime_stage) -> Path:
     """The image's WORKDIR: what the runtime stage COPYs from the context, and the bundle it
-    COPYs from the build stage, exported with the build stage's own command."""
-    with _built_once(tmp_path_factory, "runtime-image") as (image, build):
+    COPYs from the build stage, exported with the build stage's own command in a folder
+    holding exactly what that stage copies (the build_tree fixture), nothing else importable."""
+    with built_once(tmp_path_factory, "runtime-image") as (image, build):
         app = image / "app"
         if build:
-            _fill(app, build_stage, runtime_stage)
+            _fill(app, runtime_stage, copy_context, build_tree, export_argv, isolated)
     return app
 
 
-def _fill(app: Path, build_stage, runtime_stage) -> None:
+def _fill(app: Path, runtime_stage, copy_context, build_tree: Path, export_argv: list[str], isolated) -> None:
     app.mkdir(parents=True)
-    for copy in runtime_stage.all("COPY"):
-        source, target = copy.words()
-        if "from" in copy.flags():
-            bundle_target = app / target
-            continue
-        src, dst = ROOT / source, app / target
-        if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dst)
-    (export,) = [r.args for r in build_stage.all("RUN") if "-m export" in r.args]
-    words = export.split()
-    words[words.index("--out") + 1] = str(bundle_target)
+    copy_context(runtime_stage, app)
+    (from_build,) = [c for c in runtime_stage.all("COPY") if "from" in c.flags()]
+    words = list(export_argv)
+    words[words.index("--out") + 1] = str(app / from_build.words()[-1])
     # Fewer parity samples than the image build: parity itself is tested in tests/export.
-    command = [sys.executable if w == "python" else w for w in words] + ["--parity-samples", "20"]
-    proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    proc = isolated(words + ["--parity-samples", "20"], build_tree, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for path in [app, *app.rglob("*")]:  # the image's files belong to root; the service only reads them
         path.chmod(path.stat().st_mode & ~0o222)
