@@ -259,3 +259,15 @@ def test_fixed_test_sets_match_their_recorded_hash(split):
 
 def test_grasp_labels_are_core_grasps(samples):
     assert all(isinstance(g, Grasp) for s in samples["train"] for g in s.grasps)
+
+
+def test_a_target_the_scene_does_not_hold_is_named_in_the_error():
+    """Sample 0 of test_unseen has one object: target=1 says so rather than StopIteration."""
+    ds = SyntheticDataset("test_unseen")
+    assert len(ds.scene(0).objects) == 1
+    with pytest.raises(IndexError, match=r"test_unseen sample 0 has 1 object\(s\), targets 0 to 0: target=1"):
+        ds.sample(0, target=1)
+    with pytest.raises(IndexError, match="no object 3"):
+        ds.scene(0).object(3)
+    # docs/data.md's example: sample 1 has two objects, so target=1 is the other one
+    assert len(ds.scene(1).objects) == 2 and ds.sample(1, target=1).meta["object_id"] == 1

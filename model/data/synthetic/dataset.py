@@ -154,6 +154,9 @@ class SyntheticDataset:
         instead (used to check that the model reads the prompt)."""
         index = self._check_index(index)
         scene = self.scene(index)
+        if target is not None and not 0 <= target < len(scene.objects):
+            raise IndexError(f"{self.split} sample {index} has {len(scene.objects)} object(s), targets 0 to "
+                             f"{len(scene.objects) - 1}: target={target} names none of them")
         rng = self._rng(index, 1 if target is None else 10 + target)
         heldout = self.heldout_kind(index)
         vocab = prompts.VOCABULARIES[heldout]

@@ -78,7 +78,11 @@ class Scene:
     noise_seed: int
 
     def object(self, object_id: int) -> SceneObject:
-        return next(o for o in self.objects if o.id == object_id)
+        for o in self.objects:
+            if o.id == object_id:
+                return o
+        raise IndexError(f"the scene has {len(self.objects)} object(s), ids 0 to {len(self.objects) - 1}: "
+                         f"no object {object_id}")
 
 
 def random_background(rng: np.random.Generator) -> Background:
