@@ -107,9 +107,10 @@ class RefitConfig:
     the conditions y of its frozen encoder, computed once. Everything else (the schedule,
     draws per condition, λ(t), the EMA decays, the training set) is the checkpoint's own."""
 
+    # --set names these keys (docs/model.md, "Stage 2", lists them with their meaning)
     checkpoint: str = "runs/default/model.pt"
     run_dir: str = "runs/default/refit"
-    steps: int = 20_000
+    max_steps: int = 20_000  # the name stage 1 uses; `steps` is taken for it (ALIASES)
     batch_size: int = 256  # conditions a step, each with the checkpoint's draws_per_condition noise draws
     lr: float = 3e-4
     min_lr: float = 1e-5
@@ -120,6 +121,10 @@ class RefitConfig:
     log_every: int = 100
     seed: int = 0
     threads: int = 0  # 0: torch's default
+
+    # Older spellings --set still takes: the refit's step count was `steps` until it took
+    # stage 1's name, and REFIT_ARGS written then keep working.
+    ALIASES = {"steps": "max_steps"}
 
     def checked(self) -> "RefitConfig":
         if self.grasp_draw not in GRASP_DRAWS:
@@ -148,11 +153,19 @@ def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
         target: Any = cfg
         *path, name = key.strip().split(".")
         for p in path:
-            target = getattr(target, p, None)
+            parent, target = target, getattr(target, p, None)
             if not is_dataclass(target):
-                raise ValueError(f"unknown config key {key!r}")
-        if name not in {f.name for f in fields(target)}:
-            raise ValueError(f"unknown config key {key!r}")
+                nested = [f.name for f in fields(parent) if is_dataclass(getattr(parent, f.name))]
+                raise ValueError(f"unknown config key {key!r}: {p!r} is no section of {type(parent).__name__}"
+                                 f" (its sections: {', '.join(nested) or 'none'})")
+        name = getattr(target, "ALIASES", {}).get(name, name)
+        valid = [f.name for f in fields(target)]
+        if name not in valid:
+            prefix = ".".join(path) + "." if path else ""
+            nested = [f"{prefix}{f.name}.*" for f in fields(target) if is_dataclass(getattr(target, f.name))]
+            plain = [prefix + f.name for f in fields(target) if not is_dataclass(getattr(target, f.name))]
+            raise ValueError(f"unknown config key {key!r} of {type(target).__name__}; the keys are: "
+                             + ", ".join(plain + nested))
         setattr(target, name, _coerce(value, getattr(target, name)))
     return cfg
 

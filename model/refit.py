@@ -144,12 +144,12 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     start = time.perf_counter() - elapsed_before
     last_ckpt = time.perf_counter()
     log_file = open(run / "log.jsonl", "a")
-    bar = tqdm(total=rcfg.steps, initial=step, unit="step", file=sys.stderr, mininterval=2 if sys.stderr.isatty() else 60)
+    bar = tqdm(total=rcfg.max_steps, initial=step, unit="step", file=sys.stderr, mininterval=2 if sys.stderr.isatty() else 60)
     running: dict[str, float] = {}
     model.train()
-    while step < rcfg.steps:
+    while step < rcfg.max_steps:
         for group in optimizer.param_groups:
-            group["lr"] = lr_at(rcfg, step, step / rcfg.steps)
+            group["lr"] = lr_at(rcfg, step, step / rcfg.max_steps)
         idx = torch.from_numpy(rng.choice(len(rows), rcfg.batch_size, p=draw_p))
         losses = head_losses(model, target, y_all[idx], grasps_all[idx], masks_all[idx], boundaries,
                              uniform_rows=uniform_all[idx], **head_options(cfg, rcfg.grasp_draw))
@@ -173,7 +173,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
                    "loss": loss.item(), "grad_norm": float(grad_norm)} | running
             log_file.write(json.dumps(row) + "\n")
             log_file.flush()
-        if model.objective == "consistency" and step % rcfg.eval_every_steps == 0 and step < rcfg.steps:
+        if model.objective == "consistency" and step % rcfg.eval_every_steps == 0 and step < rcfg.max_steps:
             result = validate(Predictor(ema, text), val_samples)
             log_file.write(json.dumps({"kind": "val", "step": step, "minutes": (time.perf_counter() - start) / 60} | result) + "\n")
             log_file.flush()
@@ -194,7 +194,8 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
         log(", ".join(f"{k} {v:.3f}" for k, v in result.items()))
     log_file.close()
     extra = {k: record[k] for k in ("steps", "train_minutes", "hardware") if k in record}
-    extra["refit"] = vars(rcfg) | {"from_digest": digest, "minutes": minutes, "threads": torch.get_num_threads()}
+    # "steps": the refit steps run, the key the export and older checkpoints read
+    extra["refit"] = vars(rcfg) | {"steps": step, "from_digest": digest, "minutes": minutes, "threads": torch.get_num_threads()}
     save_weights(run / WEIGHTS, ema, cfg, time_points, extra)
     log(f"done: {step} refit steps in {minutes:.1f} min; weights in {run / WEIGHTS}")
     return run / WEIGHTS

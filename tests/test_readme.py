@@ -374,7 +374,7 @@ def test_make_model_trains(tmp_path):
     args = dict(w.split("=", 1) for w in words[2:])
     run = tmp_path / "run"
     tiny = " ".join(f"--set {item}" for item in TINY + [f"cache_dir={tmp_path / 'cache'}"])
-    refit = "--set steps=4 --set batch_size=8 --set log_every=2 --set eval_every_steps=1000"
+    refit = "--set max_steps=4 --set batch_size=8 --set log_every=2 --set eval_every_steps=1000"
     argv = [*MAKE, "model", f"RUN_DIR={run}", f"TRAIN_ARGS={args['TRAIN_ARGS']} {tiny}", f"REFIT_ARGS={refit}"]
     proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -342,7 +342,7 @@ def test_refit_trains_the_heads_on_frozen_conditions(trained, tmp_path):
 
     def config(steps: int) -> RefitConfig:
         return apply_overrides(RefitConfig(), [f"checkpoint={trained / WEIGHTS}", f"run_dir={tmp_path / 'refit'}",
-                                               f"steps={steps}", "batch_size=32", "warmup_steps=2", "log_every=5",
+                                               f"max_steps={steps}", "batch_size=32", "warmup_steps=2", "log_every=5",
                                                "eval_every_steps=1000", "lr=3e-3"]).checked()
 
     refit(config(40))
@@ -363,3 +363,22 @@ def test_refit_trains_the_heads_on_frozen_conditions(trained, tmp_path):
     assert (run / CONDITIONS).stat().st_mtime_ns == made
     assert [r["step"] for r in _log(run) if r["kind"] == "train"][-2:] == [45, 50]
     assert load_weights(run / WEIGHTS)[2]["refit"]["steps"] == 50
+
+
+def test_refit_keys_take_max_steps_and_the_old_steps_and_name_the_valid_ones():
+    from dataclasses import fields
+
+    from model.config import RefitConfig
+
+    assert apply_overrides(RefitConfig(), ["max_steps=7"]).max_steps == 7
+    assert apply_overrides(RefitConfig(), ["steps=9"]).max_steps == 9  # the alias REFIT_ARGS once used
+    with pytest.raises(ValueError, match="unknown config key 'max_step' of RefitConfig; the keys are: ") as raised:
+        apply_overrides(RefitConfig(), ["max_step=7"])
+    assert all(f.name in str(raised.value) for f in fields(RefitConfig))
+    with pytest.raises(ValueError, match=r"'modle' is no section of TrainConfig \(its sections: model"):
+        apply_overrides(TrainConfig(), ["modle.dim=8"])
+    with pytest.raises(ValueError, match=r"the keys are: .*model\.dim"):
+        apply_overrides(TrainConfig(), ["model.dimm=8"])
+    # docs/model.md names every refit key
+    doc = (Path(__file__).parents[2] / "docs" / "model.md").read_text()
+    assert all(f"`{f.name}`" in doc for f in fields(RefitConfig)), [f.name for f in fields(RefitConfig) if f"`{f.name}`" not in doc]
