@@ -1,6 +1,6 @@
 """Grasp rectangles and the success metric: the one definition every part of LLGD uses.
 
-Conventions (see DESIGN.md, "Grasp conventions"):
+Conventions (the API's too: docs/service.md, docs/client.md):
 
 - pixels of an image, ``x`` to the right, ``y`` down;
 - ``width`` is the gripper opening, measured along the angle direction ``u``;

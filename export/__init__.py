@@ -1,3 +1,3 @@
 """Checkpoint -> model bundle (ONNX graphs + manifest) with parity checks against torch.
 
-Built by the export issue; the bundle's contract is in DESIGN.md."""
+The bundle's contract is core/manifest.py (what the service loads)."""

@@ -1,7 +1,7 @@
 """One grasp request, computed: bytes and fields in, merged grasps and stage timings out.
 
 Synchronous and CPU-bound: the app runs it on its worker threads, never on the event
-loop. The stages are those of DESIGN.md's "One request, as data":
+loop. The stages (each timed in the answer's ``timing_ms``, docs/service.md):
 
     decode      bytes -> RGB image (size limits, see imaging); a JPEG larger than the
                 model needs is decoded at 1/2, 1/4 or 1/8 scale, and the rectangles are

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 
-# code -> HTTP status. Clients branch on the code; the status follows DESIGN.md.
+# code -> HTTP status. Clients branch on the code; docs/service.md's "Errors" table lists both.
 STATUS = {
     "invalid_image": 400,
     "unauthorized": 401,

@@ -91,10 +91,15 @@ def _describe(error: ValidationError) -> str:
     return "; ".join(parts)
 
 
+# llgd-client's own variables (docs/client.md), which a shell may export for both: not
+# settings of the service, not typos either. (LLGD_API_KEY is both a setting and the client's.)
+CLIENT_VARIABLES = frozenset({"LLGD_URL"})
+
+
 def unknown_variables() -> list[str]:
     """``LLGD_*`` variables that are no setting (a typo such as LLGD_MAX_CONCURENCY); the
     start warns about them rather than failing, since other tools may share the prefix."""
-    known = {ENV_PREFIX + name.upper() for name in Settings.model_fields}
+    known = {ENV_PREFIX + name.upper() for name in Settings.model_fields} | CLIENT_VARIABLES
     return sorted(n for n in os.environ if n.upper().startswith(ENV_PREFIX) and n.upper() not in known)
 
 

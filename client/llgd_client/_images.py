@@ -23,7 +23,8 @@ ImageInput = Union[str, "os.PathLike[str]", bytes, bytearray, memoryview, Any]
 # BMP_MAX_BYTES the bytes dominate and near the service's 10 MiB default limit, so PNG.
 BMP_MAX_BYTES = 4 * 1024 * 1024
 PNG_COMPRESSION = 1  # several times faster than OpenCV's default 3, for a slightly larger file
-DRAW_EXTRA_HINT = "install the draw extra: pip install 'llgd-client[draw]'"
+# As docs/client.md installs it: the distribution is not on an index, it is the checkout's client/.
+DRAW_EXTRA_HINT = "install the draw extra: pip install './client[draw]' (from the LLGD checkout)"
 
 
 def encode_image(image: ImageInput, jpeg_quality: int | None = None) -> tuple[str, bytes, str]:

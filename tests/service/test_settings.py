@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -92,4 +93,18 @@ def test_unknown_llgd_variables_are_reported(monkeypatch):
 
     monkeypatch.setenv("LLGD_MAX_CONCURENCY", "4")  # sic
     monkeypatch.setenv("LLGD_PORT", "8001")
+    monkeypatch.setenv("LLGD_URL", "http://127.0.0.1:8001")  # the client's, in the same shell
     assert unknown_variables() == ["LLGD_MAX_CONCURENCY"]
+
+
+def test_every_llgd_variable_the_client_reads_is_known_to_the_service():
+    """A variable the client reads is no typo to the service's start (which warns about
+    those): each is a setting or one of CLIENT_VARIABLES."""
+    from service.settings import CLIENT_VARIABLES, ENV_PREFIX, Settings
+
+    root = Path(__file__).parents[2] / "client" / "llgd_client"
+    read = {m for f in root.glob("*.py") for m in re.findall(r"\bLLGD_[A-Z_]+\b", f.read_text())}
+    assert "LLGD_URL" in read, read
+    settings = {ENV_PREFIX + name.upper() for name in Settings.model_fields}
+    assert read <= settings | CLIENT_VARIABLES, sorted(read - settings - CLIENT_VARIABLES)
+    assert not CLIENT_VARIABLES & settings
