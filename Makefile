@@ -21,7 +21,7 @@ REFIT_ARGS ?=
 
 .PHONY: help install test sheet bench bench-data bench-http lock clean model evaluate bundle serve
 .PHONY: browser
-.PHONY: docker
+.PHONY: docker image-test buildah
 .PHONY: soak
 
 help:
@@ -39,6 +39,8 @@ help:
 	@echo "make bundle      export $(MODEL_DIR)/model.pt as an ONNX model bundle into BUNDLE_DIR=$(BUNDLE_DIR): int8 where it holds here, else float32 ($(BUNDLE_DIR)-float32, -int8)"
 	@echo "make lock        re-lock the runtime (serve) dependencies into requirements/serve.lock"
 	@echo "make docker      build the service image $(IMAGE) (needs a Docker engine; none runs on the project's machines)"
+	@echo "make image-test  build the Dockerfile for real with buildah (no Docker engine; root) and check the image's CMD: uid, no torch, health, /readyz, /grasp, SIGTERM"
+	@echo "make clean       remove $(VENV), build/ and the walkthrough's outputs (scene.png, annotated.png, client-env/, eval.json, predictions.png)"
 
 $(VENV)/.installed: pyproject.toml client/pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -92,8 +94,13 @@ soak: install $(BUNDLE_DIR)/manifest.json
 # MatMuls, image encoder's convolutions) is measured against it on this machine, and
 # $(BUNDLE_DIR), the served one, is int8 where that holds, else float32 with the int8 one
 # kept at $(BUNDLE_DIR)-int8 (docs/export.md).
-bundle: install
+bundle: install $(EVAL_JSON)
 	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR) --quantize int8
+
+# The bundle records EVAL_JSON's numbers in its manifest: a model with none is evaluated
+# first (a model never evaluated would otherwise end the export in a FileNotFoundError).
+$(EVAL_JSON):
+	@echo "make bundle: $(EVAL_JSON) is missing: run 'make evaluate MODEL_DIR=$(MODEL_DIR)' first (it writes it)" >&2; exit 1
 
 # core/manifest.py holds the bundle format version: a newer format rebuilds the bundle
 $(BUNDLE_DIR)/manifest.json: $(MODEL_DIR)/model.pt core/manifest.py
@@ -109,10 +116,29 @@ docker:
 	@docker info >/dev/null 2>&1 || { echo "make docker: no Docker engine reachable here; where one runs: docker build -t $(IMAGE) ."; exit 1; }
 	docker build -t $(IMAGE) .
 
+# The Dockerfile built for real without a Docker engine: buildah builds it from a stand-in
+# python:3.11-slim (debootstrap'ed Debian bookworm, built once and kept in buildah's store)
+# with this machine's pip sources as build arguments and read-only mounts, then runs the
+# image's CMD and checks it (deploy/image_test.py). Root, as CI; not part of `make test`
+# (the build takes most of 10 minutes; tests/deploy/ checks the Dockerfile in seconds).
+image-test: install buildah $(BUNDLE_DIR)/manifest.json
+	$(PY) -m deploy.image_test --bundle $(BUNDLE_DIR)
+
+# buildah and debootstrap from Debian, installed when missing and we are root (as `browser`).
+buildah:
+	@if ! command -v buildah >/dev/null || ! command -v debootstrap >/dev/null; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -q buildah debootstrap || \
+	    { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q buildah debootstrap; }; \
+	  else echo "make image-test: buildah and debootstrap are missing: apt-get install buildah debootstrap (as root)" >&2; exit 1; fi; \
+	fi
+
 lock: install
 	$(PIP) install -q pip-tools
 	$(VENV)/bin/pip-compile --quiet --extra serve --strip-extras --no-emit-index-url --no-emit-find-links \
 		--annotation-style line -o requirements/serve.lock pyproject.toml
 
+# The README's walkthrough writes these into the checkout (git ignores them).
+WALKTHROUGH := scene.png annotated.png client-env eval.json predictions.png
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis
+	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis $(WALKTHROUGH)

@@ -1,10 +1,14 @@
 """The README is the first thing a user reads, so none of its commands may rot.
 
-Every command in its ```sh blocks has an entry in ``EXERCISED``: a test in this file that
-runs it (in a shortened form where the real one takes an hour: a tiny model for a few
-steps, fewer parity samples), an existing test elsewhere that runs the same thing, CI
-(``.ci/run``), or "not run here" for docker and kubectl, which the README must then say.
-A new README command without an entry fails ``test_every_readme_command_is_exercised``.
+Every command in its ```sh blocks, and every command written inline in its prose (a
+`` `make bundle MODEL_DIR=...` `` span: see ``PROSE_COMMAND``), has an entry in
+``EXERCISED``: a test in this file that runs it (in a shortened form where the real one
+takes an hour: a tiny model for a few steps, fewer parity samples), an existing test
+elsewhere that runs the same thing, CI (``.ci/run``), or "not run here" for docker and
+kubectl, which the README must then say. A new README command without an entry fails
+``test_every_readme_command_is_exercised``; an entry naming a test of this file that does
+not use the command (its text, or the constant holding it, in the test or its fixtures)
+fails ``test_each_test_named_uses_its_command``.
 
 The README's tables are checked against their sources too: the configuration table against
 ``service.settings.Settings``, the make targets against ``make help``, the default model's
@@ -14,6 +18,7 @@ real-photo measurement against what the served default bundle answers.
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -33,6 +38,8 @@ ROOT = Path(__file__).parents[1]
 README = (ROOT / "README.md").read_text()
 NOT_RUN = "not run here"
 CI = "ci: .ci/run runs it"
+# Benchmarks print figures and take minutes; no test runs them, and the README says so.
+BENCH = "a benchmark: never run by the tests"
 # The model of tests/model/test_train.py's TINY list: seconds per step instead of minutes.
 TINY = [
     "model.input_size=64", "model.width=8", "model.dim=32", "model.heads=2", "model.fusion_layers=1",
@@ -50,12 +57,19 @@ PHOTO = 'curl -F image=@.venv/lib/python3.11/site-packages/matplotlib/mpl-data/s
 CLIENT_INSTALL = "python3 -m venv client-env && client-env/bin/pip install './client[draw]'"
 CLIENT_CLI = 'client-env/bin/llgd-client grasp scene.png "grasp the purple ball please" --num-grasps 3 --seed 3 --out annotated.png'
 TRAIN_VIT = 'make model RUN_DIR=runs/vit TRAIN_ARGS="--set max_minutes=20 --set model.encoder=vit"'
+EVALUATE_VIT = "make evaluate MODEL_DIR=runs/vit/refit"
+BUNDLE_VIT = "make bundle MODEL_DIR=runs/vit/refit BUNDLE_DIR=bundles/mine"
+MAKE_BUNDLE = "make bundle"
+MAKE_SERVE = "make serve"
+SERVE_MINE = "make serve BUNDLE_DIR=bundles/mine"
+SERVE_FLOAT32 = "make serve BUNDLE_DIR=bundles/default-float32"
+REFIT = "python -m model.refit"
 SHOW = ".venv/bin/python -m model.show --checkpoint models/default/model.pt --out predictions.png"
 
 # README command -> how it is exercised: a test of this file, "path::test" elsewhere, CI, or
 # not run here (the README line must say so).
 EXERCISED = {
-    "make serve": "test_the_api_commands",
+    MAKE_SERVE: "test_the_api_commands",
     "make test": CI,
     SCENE: "test_the_api_commands",
     CURL: "test_the_api_commands",
@@ -68,8 +82,13 @@ EXERCISED = {
         "tests/model/test_train.py::test_ddp_with_two_cpu_processes",
     "make evaluate EVAL_JSON=eval.json": "tests/model/test_evaluate.py::test_evaluation_json",
     SHOW: "test_model_show_draws_the_default_model",
-    "make bundle": "test_the_api_commands",  # the `bundle` fixture runs make bundle's recipe
-    "make serve BUNDLE_DIR=bundles/mine": "test_the_api_commands",  # the `service` fixture does exactly this
+    MAKE_BUNDLE: "test_the_api_commands",  # the `bundle` fixture runs make bundle's recipe
+    SERVE_MINE: "test_the_api_commands",  # the `service` fixture does exactly this
+    SERVE_FLOAT32: "test_the_real_photo_measurement",  # the `service` fixture, on make bundle's float32 bundle
+    EVALUATE_VIT: "test_make_model_trains",
+    BUNDLE_VIT: "test_make_model_trains",
+    REFIT: "test_make_model_trains",  # make model's second line
+    "python -m bench": BENCH,
     "docker build -t llgd:0.1.0 . && docker run --rm -p 8000:8000 llgd:0.1.0": NOT_RUN,
     "docker compose up --build": NOT_RUN,
     "kubectl apply -f deploy/k8s/": NOT_RUN,
@@ -103,6 +122,26 @@ def readme_commands() -> list[tuple[str, str]]:
     return out
 
 
+# An inline code span of the prose that a reader would paste into a shell: a make target
+# with variables, a python -m / .venv/bin/ / curl / docker / kubectl / pip / torchrun line,
+# each optionally after NAME=value assignments. A bare `make bundle` names a target (the
+# make targets table checks those), and is taken as a command only where EXERCISED has it.
+PROSE_COMMAND = re.compile(r"(?:[A-Z][A-Z0-9_]*=\S+ )*(?:make [\w-]+ [A-Z_]+=\S+|(?:\.venv/bin/)?python3? -m \w|"
+                           r"\.venv/bin/\S+ |curl |docker |kubectl |pip |torchrun )")
+
+
+def readme_prose_commands() -> list[tuple[str, str]]:
+    """(command, its paragraph) for the commands written inline outside the code blocks."""
+    prose = re.sub(r"^```.*?^```", "", README, flags=re.S | re.M)
+    out = []
+    for paragraph in re.split(r"\n\s*\n", prose):
+        for span in re.findall(r"`([^`]+)`", paragraph):
+            span = " ".join(span.split())  # a span may wrap across lines
+            if PROSE_COMMAND.match(span) or span in EXERCISED:
+                out.append((span, paragraph))
+    return out
+
+
 def section(title: str) -> str:
     match = re.search(rf"^##+ {re.escape(title)}\n(.*?)(?=^## |\Z)", README, re.S | re.M)
     assert match, f"no section {title!r} in the README"
@@ -130,14 +169,20 @@ def ticked(cell: str) -> str | None:
 
 def test_every_readme_command_is_exercised():
     commands = readme_commands()
-    missing = [c for c, _ in commands if c not in EXERCISED]
+    prose = readme_prose_commands()
+    missing = [c for c, _ in commands + prose if c not in EXERCISED]
     assert not missing, f"README commands with no entry in EXERCISED (add a test or mark them): {missing}"
-    stale = set(EXERCISED) - {c for c, _ in commands}
+    stale = set(EXERCISED) - {c for c, _ in commands + prose}
     assert not stale, f"EXERCISED names commands the README no longer has: {sorted(stale)}"
-    for command, comment in commands:
+    for command, paragraph in prose:
+        if EXERCISED[command] == NOT_RUN:
+            assert NOT_RUN in paragraph, f"the README's paragraph with {command!r} must say it is {NOT_RUN}"
+    for command, comment in commands + [(c, NOT_RUN if NOT_RUN in p else "") for c, p in prose]:
         how = EXERCISED[command]
         if how == NOT_RUN:
-            assert f"({NOT_RUN})" in comment, f"the README must mark {command!r} as ({NOT_RUN})"
+            assert NOT_RUN in comment, f"the README must mark {command!r} as ({NOT_RUN})"
+        elif how == BENCH:
+            assert "never run by the tests" in section("Benchmarks"), "the README must say the benchmarks are never run by the tests"
         elif how == CI:
             last = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if line.strip()][-1]
             assert last.strip() == command, f".ci/run ends with {last!r}, not {command!r}"
@@ -146,6 +191,39 @@ def test_every_readme_command_is_exercised():
             assert re.search(rf"^def {name}\(", (ROOT / path).read_text(), re.M), f"{how} does not exist"
         else:
             assert callable(globals().get(how)) and how.startswith("test_"), f"no test {how} in this file"
+
+
+def _functions_here() -> dict[str, ast.FunctionDef]:
+    tree = ast.parse(Path(__file__).read_text())
+    return {node.name: node for node in tree.body if isinstance(node, ast.FunctionDef)}
+
+
+def _uses(name: str, functions: dict[str, ast.FunctionDef], seen: set[str] | None = None) -> str:
+    """The source of test or fixture ``name`` and of the fixtures of this file it takes."""
+    seen = set() if seen is None else seen
+    if name in seen or name not in functions:
+        return ""
+    seen.add(name)
+    node = functions[name]
+    text = ast.get_source_segment(Path(__file__).read_text(), node) or ""
+    return text + "".join(_uses(a.arg, functions, seen) for a in node.args.args)
+
+
+def test_each_test_named_uses_its_command():
+    """An entry must name a test that runs the command: the command's text, or the name of
+    the constant that holds it, appears in the test or in a fixture of this file it takes."""
+    functions = _functions_here()
+    constants = {value: name for name, value in globals().items() if name.isupper() and isinstance(value, str)}
+    unused = []
+    for command, how in EXERCISED.items():
+        if how in (NOT_RUN, CI, BENCH) or "::" in how:
+            continue
+        source = _uses(how, functions)
+        # the source minus EXERCISED itself: naming the command there is no use of it
+        if command not in source.replace("in EXERCISED", "") and not (
+                command in constants and re.search(rf"\b{constants[command]}\b", source)):
+            unused.append((command, how))
+    assert not unused, f"tests that EXERCISED names but that do not use the command: {unused}"
 
 
 def test_the_configuration_table_lists_every_setting_with_its_default():
@@ -252,26 +330,37 @@ def bundle(client_env_job, tmp_path_factory) -> Path:
     """`make bundle`'s own recipe (read with make -n) into a temporary folder, with fewer
     parity and int8 samples (the graphs do not depend on them)."""
     out = tmp_path_factory.mktemp("bundle") / "mine"
-    recipe = subprocess.run([*MAKE, "-n", "bundle", f"BUNDLE_DIR={out}"], cwd=ROOT, capture_output=True,
-                            text=True, timeout=60, check=True).stdout.strip().splitlines()
-    assert len(recipe) == 1 and " -m export " in recipe[0], recipe
-    run_shell(recipe[0] + " --parity-samples 8 --int8-samples 8", ROOT, timeout=600)
+    run_shell(make_recipe(MAKE_BUNDLE, f"BUNDLE_DIR={out}") + " --parity-samples 8 --int8-samples 8", ROOT, timeout=600)
     assert (out / "manifest.json").is_file()
     return out
+
+
+def make_recipe(command: str, *variables: str) -> str:
+    """The one line a README ``make TARGET VAR=...`` runs (make -n), with ``variables`` last
+    (they win over the README's)."""
+    words = shlex.split(command)
+    assert words[0] == "make", command
+    recipe = subprocess.run([*MAKE, "-n", *words[1:], *variables], cwd=ROOT, capture_output=True, text=True,
+                            timeout=60, check=True).stdout.strip().splitlines()
+    assert len(recipe) == 1, recipe
+    return recipe[0]
 
 
 @pytest.fixture(scope="module")
 def service(bundle):
     """`make serve BUNDLE_DIR=...` as the README gives it, on a free port; the whole process
     group is stopped afterwards (make, and the service under it)."""
-    assert "make serve BUNDLE_DIR=bundles/mine" in EXERCISED
+    # The README's serve lines: MAKE_SERVE, SERVE_MINE, and SERVE_FLOAT32 (what this serves).
+    target, variable = shlex.split(SERVE_FLOAT32)[1:]
+    assert shlex.split(MAKE_SERVE)[1] == shlex.split(SERVE_MINE)[1] == target
+    assert variable.startswith("BUNDLE_DIR=") and variable.endswith("-float32"), SERVE_FLOAT32
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("LLGD_")} | {"LLGD_PORT": str(port)}
     # The float32 bundle, which the README's answers are from: `make bundle` serves int8 only
     # where int8 holds on the machine, and int8 answers differ (another angle on the ball).
     # -o on the manifest: the bundle is fresh, and a model retrained meanwhile must not re-export it here.
     float32 = bundle.with_name(bundle.name + "-float32")
-    argv = [*MAKE, "-o", f"{float32}/manifest.json", "serve", f"BUNDLE_DIR={float32}"]
+    argv = [*MAKE, "-o", f"{float32}/manifest.json", target, f"BUNDLE_DIR={float32}"]
     proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     url = f"http://127.0.0.1:{port}"
@@ -336,6 +425,7 @@ def test_the_api_commands(bundle, service, scene_dir):
 
 @pytest.mark.slow
 def test_the_real_photo_measurement(service):
+    """On `make bundle`'s float32 bundle, served by SERVE_FLOAT32 (the `service` fixture)."""
     answer = json.loads(run_shell(on_port(in_checkout(PHOTO), service), ROOT).stdout)
     prompt = re.search(r'prompt="([^"]+)"', PHOTO).group(1)
     row = next(r for r in table_rows(section("What the default model can and cannot do")) if r[1] == prompt)
@@ -358,6 +448,11 @@ def test_the_client_installs_alone_and_its_cli_runs(client_env_job, service, sce
     alone = CLIENT_CLI.replace("client-env/", f"{work}/client-env/").replace(" --out annotated.png", "")
     table = run_shell(alone, scene_dir, LLGD_URL=url).stdout
     assert table.startswith("found: yes") and "seed 3" in table, table
+    # --out there needs the draw extra, and the CLI says to install it as the README does
+    picture = subprocess.run(["bash", "-c", alone + " --out annotated.png"], cwd=scene_dir, capture_output=True,
+                             text=True, timeout=120, env=os.environ | {"LLGD_URL": url})
+    assert picture.returncode == 2 and "pip install './client[draw]'" in picture.stderr, picture.stderr
+    assert "'./client[draw]'" in CLIENT_INSTALL
     # The whole line, picture included, with the project's venv (which has the draw extra).
     shutil.copy(scene_dir / "scene.png", tmp_path / "scene.png")
     full = CLIENT_CLI.replace("client-env/", f"{ROOT}/.venv/")
@@ -389,6 +484,34 @@ def test_make_model_trains(tmp_path):
 
     refit_record = read_record(run / "refit" / "model.pt")
     assert refit_record["refit"]["steps"] == 4 and refit_record["refit"]["checkpoint"] == str(run / "model.pt")
+    assert sum(f"-m {REFIT.split()[-1]} " in line for line in make_lines("model")) == 1
+
+    # Then the README's evaluate and bundle of that run's finished model, its refit (fewer
+    # samples: the recipe is what is tested), with runs/vit standing for this run.
+    local = lambda command: command.replace("runs/vit", str(run)).replace("bundles/mine", str(tmp_path / "mine"))
+    evaluation = run / "refit" / "evaluation.json"
+    assert make_recipe(local(EVALUATE_VIT)).count(f"{run}/refit/model.pt") == 1
+    run_shell(make_recipe(local(EVALUATE_VIT)) + " --samples 8", ROOT, timeout=600)
+    assert json.loads(evaluation.read_text())["summary"]
+    run_shell(make_recipe(local(BUNDLE_VIT)) + " --parity-samples 4 --int8-samples 8", ROOT, timeout=600)
+    manifest = json.loads((tmp_path / "mine" / "manifest.json").read_text())
+    assert manifest["training"]["refit_steps"] == 4 and manifest["evaluation"]["summary"]
+
+
+def make_lines(target: str) -> list[str]:
+    return subprocess.run([*MAKE, "-n", target], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                          check=True).stdout.splitlines()
+
+
+def test_make_bundle_without_an_evaluation_says_what_to_run_first(tmp_path):
+    (tmp_path / "model.pt").write_bytes(b"")  # never read: make stops before the export
+    proc = subprocess.run([*MAKE, "bundle", f"MODEL_DIR={tmp_path}", f"BUNDLE_DIR={tmp_path / 'b'}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    first = proc.stderr.strip().splitlines()[0]
+    assert first == (f"make bundle: {tmp_path}/evaluation.json is missing: run 'make evaluate MODEL_DIR={tmp_path}' "
+                     "first (it writes it)"), proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "b").exists()
 
 
 @pytest.mark.slow
