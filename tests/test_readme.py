@@ -40,6 +40,9 @@ NOT_RUN = "not run here"
 CI = "ci: .ci/run runs it"
 # Benchmarks print figures and take minutes; no test runs them, and the README says so.
 BENCH = "a benchmark: never run by the tests"
+# Run by hand where it can run (root, buildah; minutes): the README's comment says when.
+IMAGE_TEST = "make image-test"
+BY_HAND = "by hand: not in make test"
 # The model of tests/model/test_train.py's TINY list: seconds per step instead of minutes.
 TINY = [
     "model.input_size=64", "model.width=8", "model.dim=32", "model.heads=2", "model.fusion_layers=1",
@@ -89,6 +92,7 @@ EXERCISED = {
     BUNDLE_VIT: "test_make_model_trains",
     REFIT: "test_make_model_trains",  # make model's second line
     "python -m bench": BENCH,
+    IMAGE_TEST: BY_HAND,  # its fast parts are tests/deploy/test_build_stage.py and test_image_test.py
     "docker build -t llgd:0.1.0 . && docker run --rm -p 8000:8000 llgd:0.1.0": NOT_RUN,
     "docker compose up --build": NOT_RUN,
     "kubectl apply -f deploy/k8s/": NOT_RUN,
@@ -177,10 +181,14 @@ def test_every_readme_command_is_exercised():
     for command, paragraph in prose:
         if EXERCISED[command] == NOT_RUN:
             assert NOT_RUN in paragraph, f"the README's paragraph with {command!r} must say it is {NOT_RUN}"
-    for command, comment in commands + [(c, NOT_RUN if NOT_RUN in p else "") for c, p in prose]:
+    # a prose command's "comment" is its paragraph; one run by hand is marked where its block gives it
+    for command, comment in commands + [(c, p) for c, p in prose if EXERCISED[c] != BY_HAND]:
         how = EXERCISED[command]
         if how == NOT_RUN:
             assert NOT_RUN in comment, f"the README must mark {command!r} as ({NOT_RUN})"
+        elif how == BY_HAND:
+            assert re.search(r"not\s+(in|part\s+of)\s+`?make\s+test", comment), f"the README must say {command!r} is not in make test"
+            assert re.search(rf"^{re.escape(command.split()[1])}:", (ROOT / "Makefile").read_text(), re.M)
         elif how == BENCH:
             assert "never run by the tests" in section("Benchmarks"), "the README must say the benchmarks are never run by the tests"
         elif how == CI:
@@ -216,7 +224,7 @@ def test_each_test_named_uses_its_command():
     constants = {value: name for name, value in globals().items() if name.isupper() and isinstance(value, str)}
     unused = []
     for command, how in EXERCISED.items():
-        if how in (NOT_RUN, CI, BENCH) or "::" in how:
+        if how in (NOT_RUN, CI, BENCH, BY_HAND) or "::" in how:
             continue
         source = _uses(how, functions)
         # the source minus EXERCISED itself: naming the command there is no use of it

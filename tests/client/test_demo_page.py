@@ -6,6 +6,8 @@ say. ``LLGD_WRITE_DOCS=1`` also saves the screenshot as docs/demo.png."""
 from __future__ import annotations
 
 import base64
+import hashlib
+import json
 import os
 import shutil
 from pathlib import Path
@@ -147,8 +149,12 @@ def test_the_page_draws_the_answers_rectangles(server, browser, scene, tmp_path)
     assert f"seed {SEED}" in status and "ms on the server" in status
     shot = tmp_path / "demo.png"
     assert browser.save_screenshot(str(shot)) and shot.stat().st_size > 10_000
-    if os.environ.get("LLGD_WRITE_DOCS") == "1":
+    if os.environ.get("LLGD_WRITE_DOCS") == "1":  # and its record, which tests/test_docs.py checks
         shutil.copyfile(shot, ROOT / "docs" / "demo.png")
+        records = json.loads((ROOT / "docs" / "pictures.json").read_text())
+        sha256 = lambda path: hashlib.sha256(path.read_bytes()).hexdigest()  # noqa: E731
+        records["demo.png"] |= {"sha256": sha256(shot), "model_sha256": sha256(ROOT / records["demo.png"]["model"])}
+        (ROOT / "docs" / "pictures.json").write_text(json.dumps(records, indent=2, sort_keys=True) + "\n")
 
 
 def test_a_bad_answer_draws_nothing_and_says_why(server, browser, scene):
