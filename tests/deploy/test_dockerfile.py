@@ -190,3 +190,13 @@ def test_dockerignore_keeps_every_file_the_dockerfile_copies(stages):
         assert any(f == must or f.startswith(must + "/") for f in files), f"{must} is not copied"
     ignored = [f for f in files if _ignored(f)]
     assert not ignored, f".dockerignore drops files the Dockerfile copies: {ignored[:5]}"
+
+
+def test_docs_deploy_quotes_the_build_stages_own_export(build_stage):
+    """docs/deploy.md gives the export the build stage runs, word for word, and where the
+    service logs (stderr, as service/logs.py routes them)."""
+    doc = (ROOT / "docs" / "deploy.md").read_text()
+    (export,) = [r.args for r in build_stage.all("RUN") if "-m export" in r.args]
+    assert f"`{export}`" in doc, export
+    assert "logging.StreamHandler(sys.stderr)" in (ROOT / "service" / "logs.py").read_text()
+    assert "JSON lines on stderr" in doc and "on stdout" not in doc
