@@ -297,6 +297,11 @@ def local_answer(bundle: Path, body: bytes, headers: dict[str, str]) -> dict:
     from service.settings import Settings
 
     with TestClient(create_app(Settings(bundle_dir=bundle))) as client:
+        deadline = time.monotonic() + 180  # the app loads its bundle after start-up, as in the image
+        while client.get("/readyz").status_code != 200:
+            if time.monotonic() > deadline:
+                raise Failed(f"the local bundle {bundle} was not ready after 180 s")
+            time.sleep(0.2)
         r = client.post("/grasp", content=body, headers=headers)
         if r.status_code != 200:
             raise Failed(f"the local bundle {bundle} answered {r.status_code}: {r.text[:500]}")
@@ -421,7 +426,8 @@ def serve_check(args, check: Checks, ctr: str, env: dict, cmd: list[str], user: 
                    {k: mine[k] for k in ("found", "presence", "grasps", "model", "seed")}
             best = answer["grasps"][0] if answer["grasps"] else {}
             check(f"/grasp equals the local bundle's answer for seed 3 ({local})", same,
-                  f"best x {best.get('x')} y {best.get('y')} angle {best.get('angle')}, presence {answer['presence']}"
+                  f"best x {best.get('x', 0):.1f} y {best.get('y', 0):.1f} angle {best.get('angle', 0):.1f}, "
+                  f"presence {answer['presence']:.3f}, {len(answer['grasps'])} grasps"
                   if same else f"image {json.dumps(answer['grasps'][:1])} local {json.dumps(mine['grasps'][:1])}")
 
         grace = float(env.get("LLGD_DRAIN_SECONDS", 0)) + float(env.get("LLGD_GRACE_SECONDS", 30))
@@ -437,7 +443,7 @@ def serve_check(args, check: Checks, ctr: str, env: dict, cmd: list[str], user: 
             # namespace, it ends the process, and buildah says "exited on terminated".
             clean = "Application shutdown complete." in messages and (code == 0 or "subprocess exited on terminated" in text)
             check("SIGTERM ends it cleanly within the drain + grace period", clean and seconds <= grace,
-                  f"{' -> '.join(m for m in messages if m and ('shutting' in m or 'complete' in m or 'Finished' in m))}; "
+                  f"{' -> '.join(m for m in messages if m and m.startswith(('shutting', 'Application shutdown', 'Finished')))}; "
                   f"buildah exit {code} after {seconds:.1f} s (limit {grace:.0f} s)")
         except subprocess.TimeoutExpired:
             check("SIGTERM ends it cleanly within the drain + grace period", False, f"still running after {grace + 5:.0f} s")
