@@ -96,6 +96,11 @@ EXERCISED = {
     "docker build -t llgd:0.1.0 . && docker run --rm -p 8000:8000 llgd:0.1.0": NOT_RUN,
     "docker compose up --build": NOT_RUN,
     "kubectl apply -f deploy/k8s/": NOT_RUN,
+    # On Grasp-Anything: run as written (a tiny model) on a tiny Grasp-Anything++ under official keys
+    ".venv/bin/python -m model.train --set data.source=grasp-anything++ --set data.root=IMAGES "
+    "--set data.annotations_root=ANNOTATIONS --set run_dir=runs/ga": "tests/test_real_data_path.py::test_the_readme_s_grasp_anything_commands",
+    ".venv/bin/python -m model.evaluate --checkpoint runs/ga/model.pt --set data.source=grasp-anything++ --set data.root=IMAGES "
+    "--set data.annotations_root=ANNOTATIONS --json eval.json": "tests/test_real_data_path.py::test_the_readme_s_grasp_anything_commands",
 }
 
 
