@@ -18,6 +18,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from .encoding import GRASP_VECTOR_SIZE, GraspEncoding
 from .schedule import NoiseSchedule
 
+# 4: one bundle holds both precisions: ``int8`` names the int8 files of the text and
+#    encoder graphs and the start-up check (fixed inputs with their float32 outputs, and the
+#    tolerance); measurements (parity, timings, int8 success) left the manifest for the
+#    export's report beside the bundle, so two exports of a checkpoint are the same bytes.
 # 3: ``encoder`` also gives what each network reads of the condition
 #    (``consistency_condition``, ``score_condition``), computed once per condition, and
 #    ``consistency`` and ``score`` take those and ``t`` with R = 1 row or the batch of
@@ -25,8 +29,8 @@ from .schedule import NoiseSchedule
 # 2: the text encoder is its own graph (``text``: tokens -> token features) and ``encoder``
 #    takes those features, so a service can cache them per prompt; 1 had one encoder graph
 #    from tokens. Older formats are refused with the command that rebuilds the bundle.
-FORMAT_VERSION = 3
-OLDEST_FORMAT_VERSION = 3
+FORMAT_VERSION = 4
+OLDEST_FORMAT_VERSION = 3  # a format-3 bundle is float32 only, its graphs the same
 MANIFEST = "manifest.json"
 
 
@@ -82,6 +86,25 @@ class Graph(_Strict):
     outputs: list[str]
 
 
+class Check(_Strict):
+    """The start-up check of int8 against float32: ``file`` (an .npz) holds encoder inputs
+    (``image``, ``input_ids``, ``attention_mask``) of a few fixed samples and the float32
+    graphs' ``outputs`` for them; int8 passes where every output deviates by at most
+    ``tolerance`` relative to its scale (max |int8 - float32| / (1 + max |float32|))."""
+
+    file: str
+    outputs: list[str]
+    tolerance: float = Field(gt=0)
+
+
+class Int8(_Strict):
+    """The int8 variant: graph name -> file for the graphs it replaces (text, encoder)."""
+
+    graphs: dict[str, str]
+    method: dict[str, str]  # how each file was quantized
+    check: Check
+
+
 class Manifest(_Strict):
     format_version: int
     name: str
@@ -97,7 +120,8 @@ class Manifest(_Strict):
     files: dict[str, str]  # file name -> sha256
     training: dict[str, Any] = {}
     evaluation: dict[str, Any] = {}
-    parity: dict[str, Any] = {}
+    int8: Int8 | None = None  # format 4: the int8 graphs, when exported with --quantize int8
+    parity: dict[str, Any] = {}  # format 3 only; format 4 keeps measurements in the export's report
 
     @field_validator("time_points")
     @classmethod

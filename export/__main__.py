@@ -2,16 +2,23 @@
 
     python -m export --checkpoint models/default/model.pt --out bundles/default [--quantize int8]
 
-The parity report (ONNX Runtime against torch, on random inputs and on real samples, and
-the success decisions of 200 evaluation samples at 1 and 3 steps with the same noise) is
-printed and stored in the manifest; the export fails if any check fails.
+The bundle holds only what follows from the checkpoint and the code, so two exports of one
+checkpoint on one machine are the same bytes: no time, no measurement. What the export
+measures goes to a report beside it, ``<out>.report.json`` (``--report``), which is no part
+of the bundle: the parity of ONNX Runtime against torch (random inputs, real samples, and
+the success decisions of 200 evaluation samples at 1 and 3 steps with the same noise;
+the export fails if any check fails), file sizes and, with ``--quantize int8``, the int8
+check below.
 
-With ``--quantize int8`` the float32 bundle is written as ``<out>-float32``, quantized to int8
-and the two measured against each other on this machine (success and the encoder's latency,
-``export.parity.quantize_bundle``). ``--out`` gets the bundle to serve: the int8 one when it
-holds (loses at most a point of success and is faster), else a copy of the float32 one, with
-the int8 one kept as ``<out>-int8``.
+``--quantize int8`` adds the int8 text and encoder graphs to the same folder (beside the
+float32 ones; the small step graphs stay float32), with a few fixed encoder inputs and their
+float32 outputs for the service's start-up check. Which precision is served is chosen where
+the service runs, by rule (``core.precision``, LLGD_PRECISION). The export measures int8's
+success against float32 on fixed test samples at 1, 3 and 10 steps and records it with this
+CPU's instruction set; it fails only where this CPU is one on which ``auto`` serves int8
+(VNNI or AMX) and int8 loses more than a point there.
 """
+
 
 from __future__ import annotations
 
@@ -23,18 +30,19 @@ from pathlib import Path
 
 from core.manifest import load_manifest, sha256_of, write_manifest
 
-from .bundle import build_manifest, export_graphs, fresh_folder, place_served, write_tokenizer
-from .parity import TOLERANCE, check_parity, quantize_bundle
+from .bundle import build_manifest, export_graphs, fresh_folder, write_report, write_tokenizer
+from .parity import MAX_INT8_LOSS, TOLERANCE, add_int8, check_int8, check_parity
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", required=True, help="a model.pt written by model.train")
     parser.add_argument("--out", required=True, type=Path, help="the bundle folder to write (replaced)")
+    parser.add_argument("--report", type=Path, help="where the export's measurements go (default: <out>.report.json, beside the bundle)")
     parser.add_argument("--evaluation", type=Path, help="evaluation JSON to record in the manifest")
     parser.add_argument("--parity-samples", type=int, default=200, help="test samples of the float32 parity check")
     parser.add_argument("--int8-samples", type=int, default=1800, help="test samples int8 is measured on against float32")
-    parser.add_argument("--quantize", choices=["int8"], help="also quantize to int8 and serve it at --out if it holds here (else float32); float32 at <out>-float32")
+    parser.add_argument("--quantize", choices=["int8"], help="also write the int8 text and encoder graphs into the bundle (the service chooses, LLGD_PRECISION)")
     parser.add_argument("--version", default="0.3.0", help="the model's version in the manifest")
     args = parser.parse_args(argv)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
@@ -53,8 +61,9 @@ def _export(args, parser, log) -> int:
     model, time_points, record = load_weights(args.checkpoint)
     if model.objective != "consistency":
         parser.error(f"{args.checkpoint} is a {model.objective} model; only consistency models are served")
+    report_path = args.report or args.out.with_name(args.out.name + ".report.json")
     text = TextEncoder()
-    out = fresh_folder(args.out.with_name(args.out.name + "-float32") if args.quantize else args.out)
+    out = fresh_folder(args.out)
     log(f"exporting {args.checkpoint} to {out}")
     export_graphs(model, text, out)
     write_tokenizer(out, MAX_TOKENS)
@@ -67,32 +76,35 @@ def _export(args, parser, log) -> int:
     if args.evaluation:  # the headline numbers of model.evaluate's JSON
         full = json.loads(args.evaluation.read_text())
         evaluation = {k: full[k] for k in ("summary", "presence", "by_part", "by_kind") if k in full}
-    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, {}, args.version))
+    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version))
 
     log(f"checking parity on random inputs and {args.parity_samples} evaluation samples")
-    parity = check_parity(model, text, out, args.parity_samples, log)
-    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, parity, args.version))
+    report: dict = {"bundle": str(out), "checkpoint": str(args.checkpoint)}
+    report["parity"] = parity = check_parity(model, text, out, args.parity_samples, log)
+    if parity["passed"] and args.quantize:
+        log("quantizing the text and encoder graphs to int8 (into the same bundle)")
+        int8 = add_int8(out)
+        write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version, int8))
+        log(f"measuring int8 against float32 on {args.int8_samples} test samples")
+        report["int8"] = check_int8(out, args.int8_samples, log)
     load_manifest(out)  # the written bundle verifies
-    sizes = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
-    log("files: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sizes.items()))
-    log(f"export took {time.perf_counter() - start:.1f} s")
+    report["sizes"] = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
+    report["export_seconds"] = round(time.perf_counter() - start, 1)
+    write_report(report_path, report)
+    log("files: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in report["sizes"].items()))
+    log(f"export took {report['export_seconds']:.1f} s; its measurements are in {report_path} (not part of the bundle)")
     if not parity["passed"]:
         log(f"PARITY FAILED (tolerance {TOLERANCE}): {json.dumps(parity)}")
         return 1
-
-    served = {"bundle": str(args.out), "precision": "float32"}
-    if args.quantize:
-        int8 = args.out.with_name(args.out.name + "-int8")
-        log(f"quantizing to int8 and measuring it against float32 on {args.int8_samples} test samples")
-        report = quantize_bundle(model, out, int8, args.int8_samples, log)
-        log(json.dumps(report, indent=2))
-        served["precision"] = place_served(out, int8, args.out, report["holds"])
-        verdict = "holds" if report["holds"] else "does not hold on this machine (docs/export.md)"
-        log(f"int8 {verdict}: success {100 * report['mean_success_drop']:.1f} points lower on {report['samples']} samples, "
-            f"encoder {report['speedup']:.2f}x as fast; serving {served['precision']} at {args.out}"
-            + ("" if report["holds"] else f", the int8 bundle is kept at {int8}"))
-        sizes = {p.name: p.stat().st_size for p in sorted(args.out.iterdir())}
-    print(json.dumps(served | {"float32": str(out), "parity": parity, "sizes": sizes}, indent=2))
+    if "int8" in report:
+        i8 = report["int8"]
+        log(f"int8: success {100 * i8['mean_success_drop']:.1f} points lower than float32 on {i8['samples']} samples, "
+            f"measured on {i8['cpu']['instruction_set']}; {i8['verdict']}")
+        if i8["fatal"]:
+            log(f"INT8 FAILED: on this CPU ({i8['cpu']['instruction_set']}) LLGD_PRECISION=auto serves int8, and int8 loses "
+                f"more than {100 * MAX_INT8_LOSS:.0f} point of success there")
+            return 1
+    print(json.dumps({"bundle": str(out), "report": str(report_path), "files": load_manifest(out).files}, indent=2))
     return 0
 
 

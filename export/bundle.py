@@ -14,18 +14,29 @@
   the service's K hypotheses of a request). One step of Algorithm 1: f_θ.
 - ``score.onnx``: ``x_t``, ``t``, ``score_condition`` (R,Hs) -> ``score`` (B,G), for the
   teacher ODE sampler.
+- with ``--quantize int8``: ``text.int8.onnx`` and ``encoder.int8.onnx`` (the same inputs
+  and outputs) and ``int8_check.npz`` (``export.parity.add_int8``).
+
+Every file is a function of the checkpoint and the code: the ONNX exporter's node names,
+the quantizer's and the npz writer's bytes were checked to repeat (tests/export), and no
+time or measurement is written (those go to the report, ``write_report``).
 """
 
 from __future__ import annotations
 
+import io
+import json
 import shutil
 import warnings
+import zipfile
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from core.manifest import FORMAT_VERSION, Encoding, Graph, Manifest, Preprocess, Schedule, Text, sha256_of
+import numpy as np
+
+from core.manifest import FORMAT_VERSION, Encoding, Graph, Int8, Manifest, Preprocess, Schedule, Text, sha256_of
 from model import pipeline
 from model.networks import LLGD
 from model.text import MAX_TOKENS, TextEncoder, model_dir
@@ -110,7 +121,9 @@ def export_graphs(model: LLGD, text: TextEncoder, out: Path) -> None:
         _export(StepGraph(model.score), (x, t, model.score.condition_features(y)), GRAPHS["score"], out, axes)
 
 
-def build_manifest(model: LLGD, time_points: dict[int, list[float]], out: Path, training: dict, evaluation: dict, parity: dict, version: str) -> Manifest:
+def build_manifest(model: LLGD, time_points: dict[int, list[float]], out: Path, training: dict, evaluation: dict, version: str,
+                   int8: Int8 | None = None) -> Manifest:
+    """The manifest of the files in ``out``: facts of the model and the code, no measurement."""
     enc = pipeline.ENCODING
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     return Manifest(
@@ -129,7 +142,7 @@ def build_manifest(model: LLGD, time_points: dict[int, list[float]], out: Path, 
         files={name: sha256_of(out / name) for name in files},
         training=training,
         evaluation=evaluation,
-        parity=parity,
+        int8=int8,
     )
 
 
@@ -141,16 +154,20 @@ def fresh_folder(out: Path) -> Path:
     return out
 
 
-def place_served(float32: Path, int8: Path, out: Path, int8_holds: bool) -> str:
-    """Put the bundle to serve at ``out`` and say which it is: the int8 one when its report
-    holds on this machine (moved there), else a copy of the float32 one, with the int8 one
-    left at ``int8`` beside it, its report in its manifest. Whether int8 pays depends on the
-    CPU's int8 kernels (VNNI or not: docs/export.md), so the export's measurement decides."""
-    out = Path(out)
-    if out.exists():
-        shutil.rmtree(out)
-    if int8_holds:
-        shutil.move(int8, out)
-        return "int8"
-    shutil.copytree(float32, out)
-    return "float32"
+def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """An .npz (``np.load`` reads it) whose bytes depend on the arrays only: ``np.savez``
+    stamps each member with the current time, this writes a fixed one (1980-01-01)."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
+        for name in sorted(arrays):
+            data = io.BytesIO()
+            np.lib.format.write_array(data, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            archive.writestr(info, data.getvalue())
+
+
+def write_report(path: Path, report: dict) -> None:
+    """The export's measurements, beside the bundle (never inside it: they change between runs)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2) + "\n")

@@ -1,8 +1,11 @@
-"""Parity of a bundle with the torch model it came from, and the int8 variant's trade-off."""
+"""Parity of a bundle with the torch model it came from, and its int8 graphs: how they are
+made (``add_int8``) and what they cost in success against float32 (``check_int8``).
+
+Every sample the export reads comes from ``evaluation_samples`` (parity, the int8 check
+and the bundle's start-up check inputs) or ``calibration_feeds`` (int8 calibration)."""
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -11,7 +14,8 @@ import numpy as np
 import torch
 
 from core.grasp import is_success
-from core.manifest import load_manifest, sha256_of, write_manifest
+from core.manifest import Check, Int8, load_manifest
+from core.precision import INT8_CHECK_TOLERANCE, cpu_flags, instruction_set, int8_kernels, machine
 from model.data.synthetic import SyntheticDataset
 from model.networks import LLGD
 from model.predict import Predictor
@@ -142,9 +146,17 @@ def calibration_feeds(folder: Path, count: int = CALIBRATION_SAMPLES) -> list[di
     return feeds
 
 
-def quantize_graphs(folder: Path, out: Path) -> list[str]:
-    """int8 versions of the encoder graphs of ``folder`` written into ``out`` (a copy of it);
-    returns the names of the files replaced.
+INT8_FILES = {"text": "text.int8.onnx", "encoder": "encoder.int8.onnx"}
+INT8_METHOD = {"text.int8.onnx": "dynamic int8, MatMul/Gemm weights",
+               "encoder.int8.onnx": f"static QDQ int8, Conv (per-channel weights, uint8 activations calibrated on {CALIBRATION_SAMPLES} training samples)"}
+CHECK_FILE = "int8_check.npz"
+CHECK_SAMPLES = 8  # fixed inputs the service's start-up check runs int8 on
+CHECK_OUTPUTS = ["condition", "presence", "consistency_condition", "score_condition"]
+
+
+def quantize_graphs(folder: Path) -> dict[str, str]:
+    """int8 versions of the bundle's text and encoder graphs, written beside them
+    (``INT8_FILES``); returns graph name -> int8 file.
 
     - text.onnx: dynamic quantization of the MatMul/Gemm weights. MiniLM's weights are most
       of its bytes, and at batch 1 reading them is most of its time.
@@ -152,12 +164,17 @@ def quantize_graphs(folder: Path, out: Path) -> list[str]:
       uint8 activations with ranges calibrated on training samples), which ONNX Runtime runs
       with VNNI int8 kernels. Dynamically quantized convolutions (ConvInteger) run slower
       than float32 here, and quantizing the fusion's MatMuls too cost accuracy for no speed.
+
+    Calibration runs the float32 encoder in ONNX Runtime on this CPU, so the ranges (and the
+    int8 file's bytes) are the same on every run here but may differ in the last bits on
+    another CPU kind.
     """
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_dynamic, quantize_static
 
     manifest = load_manifest(folder, verify=False)
     text, encoder = manifest.graphs["text"].file, manifest.graphs["encoder"].file
-    quantize_dynamic(str(folder / text), str(out / text), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+    quantize_dynamic(str(folder / text), str(folder / INT8_FILES["text"]), weight_type=QuantType.QInt8,
+                     op_types_to_quantize=["MatMul", "Gemm"])
 
     class Feeds(CalibrationDataReader):
         def __init__(self) -> None:
@@ -166,12 +183,35 @@ def quantize_graphs(folder: Path, out: Path) -> list[str]:
         def get_next(self):
             return next(self.feeds, None)
 
-    quantize_static(str(folder / encoder), str(out / encoder), Feeds(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["Conv"],
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True)
-    return [text, encoder]
+    quantize_static(str(folder / encoder), str(folder / INT8_FILES["encoder"]), Feeds(), quant_format=QuantFormat.QDQ,
+                    op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True)
+    return dict(INT8_FILES)
+
+
+def write_check(folder: Path) -> Check:
+    """The start-up check's file: encoder inputs of ``CHECK_SAMPLES`` fixed samples and the
+    float32 graphs' outputs for them (computed here by ONNX Runtime)."""
+    from .bundle import write_arrays
+
+    bundle = Bundle(folder, threads=1)
+    samples = evaluation_samples(CHECK_SAMPLES)
+    ids, mask, _ = bundle.tokens([s.prompt for s in samples])
+    images = bundle.model_images([s.image for s in samples])
+    c = bundle.run_encoder(images, ids, mask)
+    outputs = {"condition": c.condition, "presence": c.presence, "consistency_condition": c.consistency, "score_condition": c.score}
+    write_arrays(folder / CHECK_FILE, {"image": images, "input_ids": ids, "attention_mask": mask} | outputs)
+    return Check(file=CHECK_FILE, outputs=CHECK_OUTPUTS, tolerance=INT8_CHECK_TOLERANCE)
+
+
+def add_int8(folder: Path) -> Int8:
+    """The int8 graphs and the start-up check's file, added to the float32 bundle in
+    ``folder``; returns the manifest's ``int8`` entry (the caller rewrites the manifest)."""
+    graphs = quantize_graphs(folder)
+    return Int8(graphs=graphs, method=INT8_METHOD, check=write_check(folder))
 
 
 INT8_STEPS = (1, 3, 10)
+MAX_INT8_LOSS = 0.01  # success, averaged over INT8_STEPS: more is fatal where auto would serve int8
 
 
 def success_by_steps(bundle: Bundle, samples, steps_list=INT8_STEPS, chunk: int = 100) -> dict[int, float]:
@@ -182,33 +222,38 @@ def success_by_steps(bundle: Bundle, samples, steps_list=INT8_STEPS, chunk: int 
     return {steps: float(np.mean(decisions(bundle, samples, features, steps)[0])) for steps in steps_list}
 
 
-def quantize_bundle(model: LLGD, folder: Path, out: Path, count: int, log: Callable[[str], None]) -> dict:
-    """An int8 copy of the bundle (``quantize_graphs``), with its latency and success next to
-    float32's on ``count`` test samples at 1, 3 and 10 steps; ``holds`` when success drops by
-    at most 1 point on average over the three (one step count alone is noisier: on 1800
-    samples a paired difference has a standard error of about half a point) and the
-    encoder is faster."""
-    if out.exists():
-        shutil.rmtree(out)
-    shutil.copytree(folder, out)
-    graphs = quantize_graphs(folder, out)
-    manifest = load_manifest(folder)
-    files = dict(manifest.files) | {name: sha256_of(out / name) for name in graphs}
-    # float32's parity report does not hold for int8: replaced by the quantization report below
-    int8 = manifest.model_copy(update={"files": files, "version": manifest.version + "-int8", "parity": {}})
-    write_manifest(out, int8)
+def check_int8(folder: Path, count: int, log: Callable[[str], None], flags: frozenset[str] | None = None,
+               arch: str | None = None) -> dict:
+    """int8 against float32 of the bundle in ``folder`` on ``count`` fixed test samples: success
+    at 1, 3 and 10 steps (the same noise for both), the encoder's latency and the start-up
+    check's deviation, recorded with this CPU's instruction set (``flags``/``arch``: this
+    machine's unless given). ``fatal`` where this CPU is one on which ``auto`` serves int8
+    (``core.precision.int8_kernels``) and success drops by more than ``MAX_INT8_LOSS`` on
+    average over the three step counts (one step count alone is noisier: on 1800 samples a
+    paired difference has a standard error of about half a point). Elsewhere int8 is not
+    served by ``auto``, so its loss there is recorded, not fatal."""
+    flags = cpu_flags() if flags is None else flags
+    arch = machine() if arch is None else arch
     samples = evaluation_samples(count)
-    report: dict = {"samples": len(samples)}
-    for name, path in (("float32", folder), ("int8", out)):
-        bundle = Bundle(path, threads=2)
-        report[name] = {"encoder_ms_batch1": encoder_latency_ms(bundle, samples)}
-        report[name] |= {f"success_{steps}": v for steps, v in success_by_steps(bundle, samples).items()}
+    report: dict = {"samples": len(samples), "cpu": {"instruction_set": instruction_set(flags, arch), "arch": arch,
+                                                     "int8_kernels": int8_kernels(flags, arch)}}
+    for precision in ("float32", "int8"):
+        bundle = Bundle(folder, threads=2, precision=precision)
+        report[precision] = {"encoder_ms_batch1": encoder_latency_ms(bundle, samples)}
+        report[precision] |= {f"success_{steps}": v for steps, v in success_by_steps(bundle, samples).items()}
+        if precision == "int8":
+            report["startup_check_deviation"] = bundle.int8_deviation()
     drops = [report["float32"][f"success_{s}"] - report["int8"][f"success_{s}"] for s in INT8_STEPS]
     report["max_success_drop"] = max(drops)
     report["mean_success_drop"] = float(np.mean(drops))
     report["speedup"] = report["float32"]["encoder_ms_batch1"] / report["int8"]["encoder_ms_batch1"]
-    report["holds"] = report["mean_success_drop"] <= 0.01 and report["speedup"] > 1.0  # slower is never worth it
-    report["method"] = {"text.onnx": "dynamic int8, MatMul/Gemm", "encoder.onnx": f"static QDQ int8, Conv, {CALIBRATION_SAMPLES} training samples"}
-    write_manifest(out, int8.model_copy(update={"parity": {"int8": report}}))
+    loses = report["mean_success_drop"] > MAX_INT8_LOSS
+    report["fatal"] = bool(report["cpu"]["int8_kernels"] and loses)
+    if report["cpu"]["int8_kernels"]:
+        report["verdict"] = "auto serves int8 on this CPU kind: " + ("int8 loses too much (fatal)" if loses else "int8 holds")
+    else:
+        report["verdict"] = ("auto serves float32 on this CPU kind (no VNNI or AMX): int8's loss is recorded, not fatal"
+                             + (" (it loses more than a point here)" if loses else ""))
+    report["method"] = INT8_METHOD
     log(f"int8: {report}")
     return report

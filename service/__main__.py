@@ -22,6 +22,8 @@ import uvicorn
 
 from .app import Service, create_app
 from .logs import LOG, configure
+from .runtime import DeviceError, providers
+from .server import DeadlineProtocol
 from .settings import SettingsError, available_cores, load_settings, unknown_variables
 
 
@@ -59,6 +61,13 @@ def main() -> int:
         print(f"llgd service: invalid setting: LLGD_BUNDLE_DIR={str(settings.bundle_dir)!r}: no such folder; "
               "build the default bundle with `make bundle` or point LLGD_BUNDLE_DIR at one", file=sys.stderr)
         return 2
+    try:  # LLGD_DEVICE=cuda without CUDA: refused here, in one line, not after the start
+        import onnxruntime
+
+        providers(settings.device, onnxruntime.get_available_providers())
+    except DeviceError as exc:
+        print(f"llgd service: {exc}", file=sys.stderr)
+        return 2
     configure(settings.log_level)
     for name in unknown_variables():
         LOG.warning("ignoring an environment variable that is no setting", extra={"fields": {"variable": name}})
@@ -75,6 +84,10 @@ def main() -> int:
         log_config=None,  # logs.configure already routes uvicorn's loggers to JSON
         access_log=False,  # the Gate writes one richer line per request
         timeout_graceful_shutdown=math.ceil(settings.grace_seconds),
+        # slow and idle clients (service/server.py); uvicorn's own keep-alive timer is the
+        # idle time between two requests of a connection
+        http=DeadlineProtocol.with_timeouts(settings.read_timeout, settings.idle_timeout),
+        timeout_keep_alive=settings.idle_timeout,  # type: ignore[arg-type]  (uvicorn takes a float here)
         lifespan="on",
     )
     GracefulServer(config, app.state.service, settings.drain_seconds).run()

@@ -49,6 +49,7 @@ class Service:
         self.preloaded = bundle  # a Bundle already opened (tests share one); else loaded from bundle_dir
         self.engine: Engine | None = None
         self.manifest: Any = None
+        self.precision: str | None = None  # float32 or int8, once the bundle is open
         self.phase = "starting"  # -> loading -> warming up -> ready, or failed
         self.error: str | None = None
         self.shutting_down = False
@@ -68,13 +69,21 @@ class Service:
         """Open the bundle, then warm it up with a real request; runs on its own thread."""
         import cv2
 
-        from .runtime import Bundle
+        from .runtime import open_served
 
         s = self.settings
         try:
             self.phase = "loading"
             cv2.setNumThreads(s.onnx_threads)  # OpenCV's resize pool shares the cores too
-            bundle = self.preloaded or Bundle(s.bundle_dir, threads=s.onnx_threads)
+            if self.preloaded is not None:
+                bundle, reason = self.preloaded, "a bundle opened by the caller"
+            else:  # the precision by rule on this CPU, with int8's start-up check (core/precision.py)
+                bundle, choice = open_served(s.bundle_dir, s.precision, s.device, s.onnx_threads)
+                reason = choice.reason
+            self.precision = bundle.precision
+            LOG.info("precision", extra={"fields": {"precision": bundle.precision, "device": bundle.device,
+                                                    "requested": s.precision, "reason": reason}})
+            self.metrics.model.labels(bundle.manifest.name, bundle.manifest.version, bundle.precision, bundle.device).set(1)
             self.manifest = bundle.manifest
             engine = Engine(bundle, s.hypotheses, s.min_presence, s.max_pixels, s.text_cache_size)
             self.phase = "warming up"
@@ -85,6 +94,7 @@ class Service:
             self.metrics.ready.set(0 if self.shutting_down else 1)
             LOG.info("ready", extra={"fields": {
                 "bundle": str(s.bundle_dir), "model": bundle.manifest.name, "version": bundle.manifest.version,
+                "precision": bundle.precision, "device": bundle.device,
                 "warm_up_ms": round((time.perf_counter() - start) * 1e3, 1), "onnx_threads": s.onnx_threads,
                 "max_concurrency": s.max_concurrency, "max_queue": s.max_queue, "hypotheses": s.hypotheses}})
         except Exception as exc:  # the service stays up, not ready, and says why
@@ -229,7 +239,7 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
              summary="The bundle is loaded and warmed up, and the service is not shutting down")
     async def readyz() -> dict[str, Any]:
         svc.require_ready()
-        return {"status": "ready", "model": {"name": svc.manifest.name, "version": svc.manifest.version}}
+        return {"status": "ready", "model": {"name": svc.manifest.name, "version": svc.manifest.version, "precision": svc.precision}}
 
     @app.get("/metrics", tags=["operations"], summary="Prometheus metrics",
              responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}})
@@ -241,7 +251,7 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
     async def model_info() -> dict[str, Any]:
         if svc.manifest is None or svc.phase == "failed":  # a bundle that failed its warm-up is not described as served
             svc.require_ready()
-        return svc.manifest.public()
+        return svc.manifest.public() | {"precision": svc.precision}  # what is served: float32 or int8
 
     @app.post("/grasp", response_model=GraspAnswer, responses=_errors(400, 413, 415, 422, 503), tags=["grasp"],
               summary="Grasp rectangles for the object a prompt names", openapi_extra=_GRASP_BODY)
@@ -273,7 +283,7 @@ def create_app(settings: Settings | None = None, bundle: Any = None) -> FastAPI:
         state["timings"].update(answer.timings_ms)
         svc.metrics.observe_stages(state["timings"])
         total = (time.perf_counter() - state["start"]) * 1e3
-        return JSONResponse(_answer_json(answer, fields, steps, seed, svc.manifest, total))
+        return JSONResponse(_answer_json(answer, fields, steps, seed, svc.manifest, svc.precision, total))
 
     mount_demo(app)  # GET / : the demo page (service/static), behind the API key like the rest
     return app
@@ -287,7 +297,8 @@ def _defaults(fields: GraspFields, settings: Settings) -> tuple[int, int]:
     return steps, seed
 
 
-def _answer_json(a: Answer, fields: GraspFields, steps: int, seed: int, manifest: Any, total_ms: float) -> dict[str, Any]:
+def _answer_json(a: Answer, fields: GraspFields, steps: int, seed: int, manifest: Any, precision: str | None,
+                 total_ms: float) -> dict[str, Any]:
     grasps = [
         {"x": r.grasp.x, "y": r.grasp.y, "width": r.grasp.width, "height": r.grasp.height, "angle": r.grasp.angle,
          "corners": r.grasp.corners().tolist(), "score": r.score}
@@ -303,6 +314,6 @@ def _answer_json(a: Answer, fields: GraspFields, steps: int, seed: int, manifest
         "steps": steps,
         "sampler": fields.sampler,
         "seed": seed,
-        "model": {"name": manifest.name, "version": manifest.version},
+        "model": {"name": manifest.name, "version": manifest.version, "precision": precision},
         "timing_ms": {**{k: a.timings_ms[k] for k in ("decode", "preprocess", "encode", "denoise")}, "total": total_ms},
     }

@@ -24,7 +24,7 @@ from .errors import ApiError
 from .schemas import MAX_STEPS, GraspFields, GraspJSON
 
 MAX_PARTS = 16  # image + 5 fields, with room; more is not a grasp request
-_INTEGER = re.compile(r"^[+-]?[0-9]+$")
+_INTEGER = re.compile(r"^[+-]?[0-9]+(?:\.0*)?$")  # 3, 3.0 and 3. (a zero fraction, as in JSON)
 _MAX_DIGITS = 40  # past 2^63 with room; a longer number is out of range without parsing it
 _INT_FIELDS = ("steps", "num_grasps", "seed")
 _HINTS = {
@@ -148,8 +148,9 @@ def _multipart(body: bytes, boundary: bytes | None) -> tuple[bytes, GraspFields]
 
 
 def _form_types(raw: dict[str, Any]) -> dict[str, Any]:
-    """Form fields are text: integers are parsed here (strictly: '3' yes, '3.0' or 'three'
-    no), and an empty optional field counts as absent, as HTML forms send them."""
+    """Form fields are text: integers are parsed here, as JSON Schema's ``integer`` reads a
+    number ('3' and '3.0' yes, '3.5' or 'three' no), and an empty optional field counts as
+    absent, as HTML forms send them."""
     out = dict(raw)
     for name in _INT_FIELDS:
         if name not in out:
@@ -159,11 +160,11 @@ def _form_types(raw: dict[str, Any]) -> dict[str, Any]:
             del out[name]
         elif not _INTEGER.match(text):
             shown = text if len(text) <= 40 else text[:40] + "..."
-            raise invalid(f"{name}: {shown!r} is not an integer; {_HINTS[name]}")
-        elif len(text) > _MAX_DIGITS:  # raw length: int() refuses over 4300 digits, zeros included
-            raise invalid(f"{name}: an integer of {len(text)} digits is out of range; {_HINTS[name]}")
+            raise invalid(f"{name}: {shown!r} is not an integer (a whole number); {_HINTS[name]}")
+        elif len(whole := text.split(".")[0]) > _MAX_DIGITS:  # raw length: int() refuses over 4300 digits, zeros included
+            raise invalid(f"{name}: an integer of {len(whole)} digits is out of range; {_HINTS[name]}")
         else:
-            out[name] = int(text)
+            out[name] = int(whole)
     if "sampler" in out:
         out["sampler"] = out["sampler"].strip() or "consistency"
     return out

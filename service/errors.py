@@ -14,6 +14,7 @@ STATUS = {
     "unauthorized": 401,
     "not_found": 404,
     "method_not_allowed": 405,
+    "request_timeout": 408,
     "image_too_large": 413,
     "payload_too_large": 413,
     "unsupported_media_type": 415,

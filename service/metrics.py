@@ -28,6 +28,8 @@ class Metrics:
         self.computing = Gauge("llgd_inference_running", "POST /grasp requests computing now", registry=r)
         self.queued = Gauge("llgd_inference_queued", "POST /grasp requests waiting for a computing slot", registry=r)
         self.shed = Counter("llgd_requests_shed", "POST /grasp requests refused with 503 because the queue was full", registry=r)
+        self.model = Gauge("llgd_model_info", "1 for the bundle served, labelled with its name, version, precision and device",
+                           ["name", "version", "precision", "device"], registry=r)
         self.ready = Gauge("llgd_ready", "1 when the bundle is loaded and warmed up and the service is not shutting down", registry=r)
         for stage in STAGES:  # export every series from the start, with zero counts
             self.stages.labels(stage)

@@ -14,7 +14,10 @@ In order, before the app sees the request:
    go to the server, so the app can still see a client disconnect. All bodies held at once
    share one budget (``body_budget`` bytes): a flood of large uploads is shed with 503
    ``overloaded`` instead of growing memory without bound before admission control (which
-   needs the parsed request) ever sees them.
+   needs the parsed request) ever sees them. Where the server set a deadline for the
+   request (``scope["state"]["read_deadline"]``, service/server.py: LLGD_READ_TIMEOUT from
+   its first byte), a body not all in by then is answered 408 ``request_timeout`` and the
+   connection closed.
 
 On the way out every answer, errors included, gets ``X-Request-ID`` and ``Server-Timing``;
 then the request is counted in the metrics and logged as one JSON line. An exception that
@@ -23,6 +26,7 @@ escapes the app becomes a 500 ``internal`` with a log line carrying the tracebac
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import re
 import time
@@ -50,6 +54,10 @@ class _Disconnected(Exception):
 
 
 class _OverBudget(Exception):
+    pass
+
+
+class _TimedOut(Exception):
     pass
 
 
@@ -106,7 +114,7 @@ class Gate:
                            "with the key the service was started with (LLGD_API_KEY)", extra)
                 return
             try:
-                body = await self._read_body(headers, receive, held)
+                body = await self._read_body(headers, receive, held, state.get("read_deadline"))
             except _OverBudget:
                 self.metrics.shed.inc()
                 await fail("overloaded", "the service is receiving too many large uploads at once; retry after the "
@@ -119,6 +127,10 @@ class Gate:
                 return
             except _Disconnected:
                 sent["status"] = CLIENT_CLOSED
+                return
+            except _TimedOut:
+                await fail("request_timeout", "the request's body did not all arrive within the server's read timeout "
+                           "(LLGD_READ_TIMEOUT, from its first byte); send the whole request at once", {"Connection": "close"})
                 return
             await self.app(scope, _replay(body, receive), send_out)
         except Exception:
@@ -138,13 +150,17 @@ class Gate:
         # text is latin-1 decoded by the server, so encoding it back gives the sent bytes.
         return scheme.lower() == "bearer" and hmac.compare_digest(token.strip().encode("latin-1"), self.api_key or b"")
 
-    async def _read_body(self, headers: Headers, receive: Receive, held: list[int]) -> bytes:
+    async def _read_body(self, headers: Headers, receive: Receive, held: list[int], deadline: float | None) -> bytes:
         declared = headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.max_body:
             raise _TooLarge  # refused before one byte of it is read
         chunks, size = [], 0
         while True:
-            message = await receive()
+            try:  # deadline: the event loop's clock, as the server set it
+                async with asyncio.timeout_at(deadline):
+                    message = await receive()
+            except TimeoutError:
+                raise _TimedOut from None
             if message["type"] == "http.disconnect":
                 raise _Disconnected
             chunk = message.get("body", b"")

@@ -11,8 +11,30 @@ import numpy as np
 
 from core.encoding import InputTransform, normalise_images
 from core.grasp import Grasp, grasps_of
-from core.manifest import Manifest, load_manifest
+from core.manifest import BundleError, Manifest, load_manifest
+from core.precision import Choice, choose, cpu_flags, machine
 from core.sampler import consistency_sample, ode_sample, time_points_for
+
+PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider"}
+
+
+class DeviceError(Exception):
+    """LLGD_DEVICE names a device this ONNX Runtime cannot run on (one line, for the start)."""
+
+
+def providers(device: str, available: Sequence[str]) -> list[str]:
+    """ONNX Runtime's execution providers for ``device`` given the ``available`` ones
+    (``onnxruntime.get_available_providers()``): CUDA first with the CPU behind it for the
+    few nodes CUDA lacks, or the CPU alone. DeviceError where CUDA is asked and absent."""
+    if device == "cpu":
+        return [PROVIDERS["cpu"]]
+    if device != "cuda":
+        raise DeviceError(f"LLGD_DEVICE={device!r}: choose cpu or cuda")
+    if PROVIDERS["cuda"] not in available:
+        raise DeviceError("LLGD_DEVICE=cuda, but this ONNX Runtime has no CUDA execution provider (it has "
+                          f"{', '.join(available) or 'none'}): install the serve-gpu extra (onnxruntime-gpu in place of "
+                          "onnxruntime) on a machine with an NVIDIA GPU and its driver, or set LLGD_DEVICE=cpu")
+    return [PROVIDERS["cuda"], PROVIDERS["cpu"]]
 
 
 def _runner(session) -> Callable[[dict[str, np.ndarray]], list[np.ndarray]]:
@@ -58,15 +80,27 @@ class Bundle:
     requests need, for microseconds saved per run).
 
     The text encoder is a graph of its own (``text_features``), so the service can cache
-    its output per prompt; ``run_condition`` takes those features, ``run_encoder`` both."""
+    its output per prompt; ``run_condition`` takes those features, ``run_encoder`` both.
 
-    def __init__(self, folder: str | Path, threads: int = 0, spinning: bool = False) -> None:
+    ``precision``: "int8" runs the bundle's int8 text and encoder graphs (the step graphs
+    are float32 in both); ``device``: "cuda" runs every graph with ONNX Runtime's CUDA
+    provider. Which to use is the service's choice (``open_served``)."""
+
+    def __init__(self, folder: str | Path, threads: int = 0, spinning: bool = False, precision: str = "float32",
+                 device: str = "cpu") -> None:
         import onnxruntime as ort
         from tokenizers import Tokenizer
 
         self.folder = Path(folder)
         self.manifest: Manifest = load_manifest(self.folder)  # refuses altered files, newer formats
         m = self.manifest
+        if precision not in ("float32", "int8"):
+            raise ValueError(f"precision {precision!r}: choose float32 or int8")
+        if precision == "int8" and m.int8 is None:
+            raise BundleError(f"{self.folder} has no int8 graphs; export it with --quantize int8 (make bundle does)")
+        self.precision, self.device = precision, device
+        chosen = providers(device, ort.get_available_providers())
+        files = {name: g.file for name, g in m.graphs.items()} | (m.int8.graphs if precision == "int8" and m.int8 else {})
         self.schedule = m.schedule.build()
         self.encoding = m.encoding.build()
         options = ort.SessionOptions()
@@ -75,7 +109,7 @@ class Bundle:
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
 
         def session(name: str):
-            return ort.InferenceSession(str(self.folder / m.graphs[name].file), options, providers=["CPUExecutionProvider"])
+            return ort.InferenceSession(str(self.folder / files[name]), options, providers=chosen)
 
         self.text = session("text")
         self.encoder, self.consistency, self.score = session("encoder"), session("consistency"), session("score")
@@ -84,6 +118,22 @@ class Bundle:
         self.tokenizer = Tokenizer.from_file(str(self.folder / m.text.tokenizer))
         self.tokenizer.enable_truncation(m.text.max_tokens)
         self.tokenizer.no_padding()
+
+    def int8_deviation(self) -> dict[str, float]:
+        """This bundle's encoder outputs on the manifest's check inputs against the float32
+        outputs shipped with them: max |this - float32| / (1 + max |float32|) per output."""
+        check = self.manifest.int8.check if self.manifest.int8 else None
+        if check is None:
+            raise BundleError(f"{self.folder} has no int8 check (a float32-only bundle)")
+        with np.load(self.folder / check.file, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        c = self.run_encoder(arrays["image"], arrays["input_ids"], arrays["attention_mask"])
+        got = {"condition": c.condition, "presence": c.presence, "consistency_condition": c.consistency, "score_condition": c.score}
+        out = {}
+        for name in check.outputs:
+            ref = arrays[name].astype(np.float64)
+            out[name] = float(np.max(np.abs(got[name].astype(np.float64) - ref)) / (1.0 + np.max(np.abs(ref))))
+        return out
 
     # --- inputs -------------------------------------------------------------------------
 
@@ -165,3 +215,30 @@ class Bundle:
         """``to_image`` as (K, 5) rectangle rows (``core.grasp.as_array``)."""
         s = self.manifest.preprocess.input_size
         return self.transform(image_size).to_image_rects(self.encoding.decode_rects(vectors, (s, s)))
+
+
+def open_served(folder: str | Path, requested: str = "auto", device: str = "cpu", threads: int = 0,
+                flags: frozenset[str] | None = None, arch: str | None = None) -> tuple[Bundle, Choice]:
+    """The bundle opened in the precision the service serves, by ``core.precision.choose``
+    on this CPU's flags (``flags``/``arch`` replace them in tests). Where the rule picks int8,
+    the start-up check runs it on the bundle's check inputs; where any output deviates from
+    the shipped float32 outputs by more than the manifest's tolerance, float32 is served
+    instead and the reason says so."""
+    manifest = load_manifest(folder)
+    flags = cpu_flags() if flags is None else flags
+    arch = machine() if arch is None else arch
+    choice = choose(requested, device, flags, arch, manifest.int8 is not None)
+    bundle = Bundle(folder, threads=threads, precision=choice.precision, device=device)
+    if choice.check:
+        assert manifest.int8 is not None
+        tolerance = manifest.int8.check.tolerance
+        deviation = bundle.int8_deviation()
+        worst = max(deviation, key=deviation.__getitem__)
+        if deviation[worst] > tolerance:
+            choice = Choice("float32", False, f"{choice.reason}, but the int8 start-up check failed ({worst} deviates "
+                            f"{deviation[worst]:.3g} from float32, tolerance {tolerance:g}): serving float32")
+            bundle = Bundle(folder, threads=threads, precision="float32", device=device)
+        else:
+            choice = Choice("int8", True, f"{choice.reason}; the int8 start-up check passed (largest deviation "
+                            f"{deviation[worst]:.3g}, tolerance {tolerance:g})")
+    return bundle, choice

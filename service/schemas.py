@@ -3,9 +3,9 @@ JSON), the answer, and the error body; the OpenAPI document is built from these.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, StrictStr, model_validator
 
 MAX_PROMPT_CHARS = 1000
 MAX_STEPS = {"consistency": 20, "ode": 1000}  # network calls per request
@@ -19,6 +19,16 @@ Sampler = Literal["consistency", "ode"]
 PROMPT_SCHEMA = {"minLength": 1, "maxLength": MAX_PROMPT_CHARS, "pattern": r"\S"}
 
 
+def _whole_float(v: object) -> object:
+    """JSON Schema's ``integer`` is any number whose fraction is zero (``3.0`` is one): such a
+    float becomes its int; ``3.5`` stays a float, which StrictInt refuses (a 422)."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
+# What the OpenAPI document calls an integer: 3 and 3.0 yes; 3.5, "3" and true no (strict).
+Whole = Annotated[StrictInt, BeforeValidator(_whole_float)]
+
+
 def _steps_by_sampler(schema: dict) -> None:
     """In the OpenAPI view: the bound on ``steps`` depends on the sampler (20 for consistency,
     the default; 1000 for ode), said with JSON Schema's if/then/else so that clients and
@@ -29,16 +39,16 @@ def _steps_by_sampler(schema: dict) -> None:
 
 
 class GraspFields(BaseModel):
-    """The fields beside the image. Strict types: a float or a string where an integer is
-    asked is refused (multipart fields are parsed to integers first, see ``bodies``)."""
+    """The fields beside the image. Strict types, as JSON Schema reads them: an integer field
+    takes 3 or 3.0, never 3.5, "3" or true (multipart fields are parsed first, see ``bodies``)."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra=_steps_by_sampler)
 
     prompt: StrictStr = Field(description="What to grasp, 1-1000 characters after trimming whitespace",
                               examples=["grasp the red mug by its handle"], json_schema_extra=PROMPT_SCHEMA)
-    steps: StrictInt | None = Field(None, ge=1, le=MAX_STEPS["ode"], description="Network calls: 1-20 for consistency (default 3), 1-1000 for ode (default 100)")
-    num_grasps: StrictInt = Field(1, ge=1, le=MAX_NUM_GRASPS, description="How many merged grasps to return, best first")
-    seed: StrictInt | None = Field(None, ge=0, lt=SEED_LIMIT, description="Noise seed; drawn and returned when absent")
+    steps: Whole | None = Field(None, ge=1, le=MAX_STEPS["ode"], description="Network calls: 1-20 for consistency (default 3), 1-1000 for ode (default 100)")
+    num_grasps: Whole = Field(1, ge=1, le=MAX_NUM_GRASPS, description="How many merged grasps to return, best first")
+    seed: Whole | None = Field(None, ge=0, lt=SEED_LIMIT, description="Noise seed; drawn and returned when absent")
     sampler: Sampler = Field("consistency", description="consistency (Algorithm 1) or ode (the teacher, for comparison)")
 
     @model_validator(mode="after")
@@ -103,6 +113,7 @@ class ImageSize(BaseModel):
 class ModelInfo(BaseModel):
     name: str
     version: str
+    precision: Literal["float32", "int8"] = Field(description="the precision of the encoder graphs served (LLGD_PRECISION)")
 
 
 class Timing(BaseModel):
@@ -128,7 +139,7 @@ class GraspAnswer(BaseModel):
 
 
 class ErrorDetail(BaseModel):
-    code: Literal["invalid_image", "unauthorized", "not_found", "method_not_allowed", "image_too_large",
+    code: Literal["invalid_image", "unauthorized", "not_found", "method_not_allowed", "request_timeout", "image_too_large",
                   "payload_too_large", "unsupported_media_type", "invalid_field", "internal", "overloaded", "not_ready"]
     message: str = Field(description="what went wrong and what to change")
     request_id: str

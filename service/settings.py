@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, ValidationError, field_validator
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from core.merge import DEFAULT_HYPOTHESES
@@ -58,6 +58,28 @@ class Settings(BaseSettings):
     # within grace_seconds.
     drain_seconds: float = Field(1.0, ge=0.0, le=300.0)
     grace_seconds: float = Field(30.0, gt=0.0, le=3600.0)
+    # The precision served (core/precision.py): auto = int8 where the CPU has VNNI or AMX and
+    # the bundle's start-up check passes, float32 everywhere else; never chosen by a timing.
+    precision: Literal["auto", "float32", "int8"] = "auto"
+    # cuda: ONNX Runtime's CUDA provider (the serve-gpu extra), float32; refused at start where absent
+    device: Literal["cpu", "cuda"] = "cpu"
+    # Slow and idle clients (service/server.py): a request's headers and body must all have
+    # arrived within read_timeout seconds of its first byte (a deadline, not an idle timer,
+    # which a trickle of a byte a second would keep alive), else 408 or closed; a connection
+    # with no request under way is closed after idle_timeout seconds of silence.
+    read_timeout: float = Field(30.0, gt=0.0, le=3600.0)
+    idle_timeout: float = Field(5.0, gt=0.0, le=3600.0)
+
+    @field_validator("precision", "device", mode="before")
+    @classmethod
+    def _lower(cls, v: object) -> object:
+        return v.lower() if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _cuda_is_float32(self) -> "Settings":
+        if self.device == "cuda" and self.precision == "int8":
+            raise ValueError("LLGD_PRECISION=int8 with LLGD_DEVICE=cuda: CUDA serves the float32 graphs; set LLGD_PRECISION=auto or float32")
+        return self
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -84,7 +106,10 @@ class Settings(BaseSettings):
 def _describe(error: ValidationError) -> str:
     parts = []
     for e in error.errors():
-        field = str(e["loc"][0]) if e["loc"] else "?"
+        if not e["loc"]:  # a rule across settings: its message names the variables
+            parts.append(str(e["msg"]).removeprefix("Value error, "))
+            continue
+        field = str(e["loc"][0])
         got = e.get("input")
         shown = "(hidden)" if field == "api_key" else repr(got)
         parts.append(f"{ENV_PREFIX}{field.upper()}={shown}: {e['msg']}")

@@ -63,7 +63,7 @@ def test_multipart_answer_has_every_field(client, png, bundle):
     assert a["found"] is True and 0.0 <= a["presence"] <= 1.0
     assert a["image"] == {"width": 96, "height": 64} and a["prompt"] == PROMPT and a["truncated"] is False
     assert (a["steps"], a["sampler"], a["seed"]) == (3, "consistency", 7)
-    assert a["model"] == {"name": bundle.manifest.name, "version": bundle.manifest.version}
+    assert a["model"] == {"name": bundle.manifest.name, "version": bundle.manifest.version, "precision": "float32"}
     assert set(a["timing_ms"]) == {"decode", "preprocess", "encode", "denoise", "total"}
     assert all(v >= 0 for v in a["timing_ms"].values())
     assert a["timing_ms"]["total"] >= sum(a["timing_ms"][k] for k in ("decode", "preprocess", "encode", "denoise"))
@@ -228,7 +228,8 @@ JSON_CASES = [
     ({"steps": 21}, "steps"),
     ({"steps": 10**30}, "steps"),
     ({"steps": 2.5}, "steps"),
-    ({"steps": 3.0}, "steps"),
+    ({"num_grasps": 1.5}, "num_grasps"),
+    ({"seed": 7.25}, "seed"),
     ({"steps": "3"}, "steps"),
     ({"steps": True}, "steps"),
     ({"steps": 1001, "sampler": "ode"}, "steps"),
@@ -266,7 +267,8 @@ def test_422_for_malformed_json(client, raw):
 @pytest.mark.parametrize(
     "fields,named",
     [
-        ({"steps": "3.0"}, "steps"),
+        ({"steps": "3.5"}, "steps"),
+        ({"seed": "7.25"}, "seed"),
         ({"steps": "three"}, "steps"),
         ({"steps": "1" * 500}, "steps"),
         ({"seed": "0" * 5000 + "1"}, "seed"),
@@ -423,11 +425,12 @@ def test_metrics_content(make_client, png):
     assert "llgd_requests_in_flight 1.0" in text  # this very request
     assert "llgd_requests_shed_total 0.0" in text and "llgd_ready 1.0" in text
     assert "llgd_inference_running 0.0" in text and "llgd_inference_queued 0.0" in text
+    assert 'precision="float32"' in next(line for line in text.splitlines() if line.startswith("llgd_model_info{"))
 
 
 def test_v1_model_is_the_public_manifest(client, bundle):
     info = client.get("/v1/model").json()
-    assert info == json.loads(json.dumps(bundle.manifest.public()))
+    assert info == json.loads(json.dumps(bundle.manifest.public() | {"precision": "float32"}))
     assert "files" not in info and info["name"] == bundle.manifest.name
 
 
@@ -507,3 +510,26 @@ def test_admission_bounds_computing_and_waiting_and_sheds_at_once():
             pass
 
     asyncio.run(scenario())
+
+
+@pytest.mark.parametrize("field", ["steps", "num_grasps", "seed"])
+def test_integer_fields_take_what_their_schema_says(client, png, field):
+    """JSON Schema's ``integer`` (the OpenAPI document's type for these fields) admits 3.0 and
+    refuses 3.5: the service agrees, in JSON and in multipart form fields, and answers 3.0
+    as 3."""
+    jsonschema_rs = pytest.importorskip("jsonschema_rs", reason="schemathesis' validator, with the dev extra")
+
+    doc = client.get("/openapi.json").json()
+    schema = doc["components"]["schemas"]["GraspJSON"]["properties"][field]
+    validator = jsonschema_rs.validator_for(schema)
+    assert validator.is_valid(3.0) and validator.is_valid(3) and not validator.is_valid(3.5)
+    image = base64.b64encode(png).decode()
+    whole = client.post("/grasp", json={"image": image, "prompt": PROMPT, field: 3.0})
+    assert whole.status_code == 200, whole.text
+    answered = whole.json()
+    assert (len(answered["grasps"]) <= 3) if field == "num_grasps" else (answered[field] == 3)
+    assert client.post("/grasp", json={"image": image, "prompt": PROMPT, field: 3.5}).status_code == 422
+    form = post(client, png, **{field: "3.0"})
+    assert form.status_code == 200, form.text
+    err = assert_error(post(client, png, **{field: "3.5"}), 422, "invalid_field")
+    assert field in err["message"] and "whole number" in err["message"]

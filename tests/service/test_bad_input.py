@@ -210,7 +210,7 @@ def cases(encoded, picture) -> list[Case]:
         Case("seed 2^63 - 1", lambda c: post(c, png, seed=2**63 - 1), 200, check=sized(50, 30)),
         Case("unknown sampler", lambda c: post(c, png, sampler="ddim"), 422, "invalid_field", ("sampler", "consistency")),
         Case("unknown field", lambda c: post(c, png, colour="red"), 422, "invalid_field", ("colour",)),
-        Case("JSON steps 3.0", lambda c: post_json(c, {"image": b64(png), "prompt": PROMPT, "steps": 3.0}), 422,
+        Case("JSON steps 3.5", lambda c: post_json(c, {"image": b64(png), "prompt": PROMPT, "steps": 3.5}), 422,
              "invalid_field", ("steps",)),
         Case("JSON steps \"3\"", lambda c: post_json(c, {"image": b64(png), "prompt": PROMPT, "steps": "3"}), 422,
              "invalid_field", ("steps",)),

@@ -6,8 +6,9 @@ codes, content types, headers and bodies (the error body included).
 Bounded: a fixed number of examples per operation and mode (``EXAMPLES``), deterministic
 generation (the same inputs on every run, so a failure reproduces), and a per-example
 deadline. Not checked: that every schema-valid body is answered 200 (schemathesis'
-``positive_data_acceptance``): a generated ``image`` is random bytes, a 400 by design, and
-JSON Schema's ``integer`` admits ``3.0``, which the API refuses on purpose (docs/service.md).
+``positive_data_acceptance``): a generated ``image`` is random bytes, a 400 by design.
+JSON Schema's ``integer`` admits ``3.0``, and so does the API (tests/service/test_app.py
+checks the two agree on 3, 3.0 and 3.5).
 """
 
 from __future__ import annotations
