@@ -33,8 +33,10 @@ COPY model/ model/
 COPY export/ export/
 COPY models/default/ models/default/
 # The export checks ONNX Runtime against torch on held-out samples and fails the build if
-# they disagree. As `make bundle`, it serves the int8 quantization where it holds on the
-# CPU that builds the image (VNNI), else float32 (docs/export.md): build where you deploy.
+# they disagree. As `make bundle`, the bundle holds float32 and int8 encoders; the service
+# picks one on the machine that runs the image (LLGD_PRECISION=auto: int8 with VNNI or AMX,
+# float32 elsewhere; docs/export.md), so the build machine's CPU does not decide. The
+# export's measurements go to /out/bundle.report.json, which the runtime stage leaves out.
 RUN python -m export --checkpoint models/default/model.pt --evaluation models/default/evaluation.json --out /out/bundle --quantize int8
 
 # ---- stage 2: the runtime, no torch, no compilers, no training code ----

@@ -36,7 +36,7 @@ help:
 	@echo "make soak        5 minutes of steady load on one service: p99 and RSS per window, flat or not (SOAK_ARGS=--minutes 1)"
 	@echo "make model       train the default model from scratch on 2 CPU cores into $(RUN_DIR), then refit its heads into $(RUN_DIR)/refit"
 	@echo "make evaluate    evaluate $(MODEL_DIR)/model.pt on the fixed test splits into EVAL_JSON=$(EVAL_JSON)"
-	@echo "make bundle      export $(MODEL_DIR)/model.pt as an ONNX model bundle into BUNDLE_DIR=$(BUNDLE_DIR): int8 where it holds here, else float32 ($(BUNDLE_DIR)-float32, -int8)"
+	@echo "make bundle      export $(MODEL_DIR)/model.pt as one ONNX model bundle, float32 and int8, into BUNDLE_DIR=$(BUNDLE_DIR) (measurements: $(BUNDLE_DIR).report.json)"
 	@echo "make lock        re-lock the runtime (serve) dependencies into requirements/serve.lock"
 	@echo "make docker      build the service image $(IMAGE) (needs a Docker engine; none runs on the project's machines)"
 
@@ -88,10 +88,9 @@ bench: install
 soak: install $(BUNDLE_DIR)/manifest.json
 	$(PY) -m bench.soak --bundle $(BUNDLE_DIR) $(SOAK_ARGS)
 
-# The float32 bundle goes to $(BUNDLE_DIR)-float32; its int8 quantization (text encoder's
-# MatMuls, image encoder's convolutions) is measured against it on this machine, and
-# $(BUNDLE_DIR), the served one, is int8 where that holds, else float32 with the int8 one
-# kept at $(BUNDLE_DIR)-int8 (docs/export.md).
+# One folder with both precisions of the encoders (int8: the text encoder's MatMuls and the
+# image encoder's convolutions), the same bytes on every run; the service picks one where it
+# runs (LLGD_PRECISION, docs/export.md). What the export measures goes to $(BUNDLE_DIR).report.json.
 bundle: install
 	$(PY) -m export --checkpoint $(MODEL_DIR)/model.pt --evaluation $(EVAL_JSON) --out $(BUNDLE_DIR) --quantize int8
 

@@ -49,13 +49,14 @@ def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
 
 
 def float32_of(bundle: Path) -> Path:
-    """The float32 bundle that ``make bundle``'s int8 one was quantized from."""
-    return bundle.with_name(bundle.name + "-float32")
+    """The bundle whose float32 graphs are measured: ``make bundle``'s one folder holds both
+    precisions (the service picks one, LLGD_PRECISION; the benchmarks pin it)."""
+    return bundle
 
 
 def int8_of(bundle: Path) -> Path:
-    """``make bundle``'s int8 bundle: the served one, or beside it where int8 did not hold."""
-    return bundle if precision(bundle) == "int8" else bundle.with_name(bundle.name + "-int8")
+    """The bundle whose int8 graphs are measured: the same folder."""
+    return bundle
 
 
 def served(r: dict) -> str:
@@ -325,7 +326,9 @@ def main(argv: list[str] | None = None) -> int:
         ("accuracy", lambda: accuracy.run(args.bundle, args.evaluation, requests=10 if q else 40)),
         ("http", lambda: __import__("bench.http_latency", fromlist=["run"]).run(
             args.bundle, requests=30 if q else 120, label=precision(args.bundle),
-            also={"float32": float32} if (float32 / "manifest.json").is_file() else None, also_steps=(3, 10))),
+            also={other: args.bundle for other in ("float32", "int8") if other != precision(args.bundle)
+                  and (other == "float32" or json.loads((args.bundle / "manifest.json").read_text()).get("int8"))},
+            also_steps=(3, 10))),
         ("denoise", lambda: denoise.run(args.bundle, repeats=10 if q else 40)),
         ("engines", lambda: engines.run(float32, int8_of(args.bundle), args.checkpoint, repeats=15 if q else 60, samples=40 if q else 1800)),
         ("tuning", lambda: tuning.run(args.bundle, repeats=15 if q else 40, seconds=2.0 if q else 4.0)),

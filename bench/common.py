@@ -72,9 +72,12 @@ def scene(index: int = 4, size: tuple[int, int] = (640, 480)) -> tuple[np.ndarra
 
 
 def precision(bundle: Path) -> str:
-    """'int8' for a bundle of ``export --quantize int8``, else 'float32'."""
+    """What ``LLGD_PRECISION=auto`` serves of ``bundle`` on this machine, by the rule
+    (``core.precision``; the start-up check is the service's): 'int8' or 'float32'."""
+    from core.precision import choose, cpu_flags, machine as arch
+
     manifest = json.loads((bundle / "manifest.json").read_text()) if (bundle / "manifest.json").is_file() else {}
-    return "int8" if "int8" in manifest.get("parity", {}) else "float32"
+    return choose("auto", "cpu", cpu_flags(), arch(), bool(manifest.get("int8"))).precision
 
 
 def new_prompt(i: int, base: str) -> str:

@@ -9,6 +9,8 @@ share of a request (text + image/fusion + 3 steps).
 
 from __future__ import annotations
 
+import json
+
 import time
 from pathlib import Path
 
@@ -104,14 +106,16 @@ def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int 
                 out["eager_vs_onnx"].append({"threads": threads, "part": name, "torch_ms": median(tt), "onnx_ms": median(to),
                                              "ratio": median(tt) / median(to)})
     torch.set_num_threads(len(__import__("os").sched_getaffinity(0)))
-    if int8_dir is not None and (int8_dir / "manifest.json").is_file():
+    if int8_dir is not None and (int8_dir / "manifest.json").is_file() and json.loads((int8_dir / "manifest.json").read_text()).get("int8"):
         from export.parity import evaluation_samples, success_by_steps
 
         chosen = evaluation_samples(samples)
-        for name, folder in (("float32", bundle_dir), ("int8", int8_dir)):
-            bundle = Bundle(folder, threads=1)
+        for name, folder in (("float32", bundle_dir), ("int8", int8_dir)):  # one folder, both precisions
+            bundle = Bundle(folder, threads=1, precision=name)
             parts, _ = parts_onnx(bundle, image, prompt, hypotheses)
-            size = sum(p.stat().st_size for p in folder.iterdir() if p.suffix == ".onnx")
+            m = bundle.manifest  # the ONNX files this precision runs
+            files = {g: graph.file for g, graph in m.graphs.items()} | (m.int8.graphs if name == "int8" and m.int8 else {})
+            size = sum((folder / f).stat().st_size for f in files.values())
             row = {"bundle": name, "text_ms": timed(parts["text"], repeats), "image_fusion_ms": timed(parts["image+fusion"], repeats),
                    "onnx_mb": size / 1e6}
             row |= {f"success_{k}": v for k, v in success_by_steps(bundle, chosen).items()}

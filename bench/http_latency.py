@@ -70,7 +70,8 @@ def run(bundle: Path, requests: int = 100, warmup: int = 10, steps_list=(1, 3, 1
     rows = []
     base = 0
     for name, folder, counts in [(label, bundle, steps_list)] + [(k, v, also_steps) for k, v in (also or {}).items()]:
-        with service(folder, **(settings or {})) as server:
+        pinned = {"precision": name} if name in ("float32", "int8") else {}  # the row's label is what is served
+        with service(folder, **(settings or {}) | pinned) as server:
             for steps in counts:
                 for fresh in (False, True):
                     rows.append(measure(server.url, jpeg, prompt, steps, requests, warmup, fresh, start=base) | {"bundle": name})

@@ -222,6 +222,16 @@ def success_by_steps(bundle: Bundle, samples, steps_list=INT8_STEPS, chunk: int 
     return {steps: float(np.mean(decisions(bundle, samples, features, steps)[0])) for steps in steps_list}
 
 
+def int8_verdict(mean_drop: float, kernels: bool) -> tuple[bool, str]:
+    """(fatal, verdict): fatal only where ``auto`` would serve int8 on this CPU kind
+    (``kernels``: VNNI or AMX) and int8 loses more than ``MAX_INT8_LOSS`` of success."""
+    loses = mean_drop > MAX_INT8_LOSS
+    if kernels:
+        return loses, "auto serves int8 on this CPU kind: " + ("int8 loses too much (fatal)" if loses else "int8 holds")
+    return False, ("auto serves float32 on this CPU kind (no VNNI or AMX): int8's loss is recorded, not fatal"
+                   + (" (it loses more than a point here)" if loses else ""))
+
+
 def check_int8(folder: Path, count: int, log: Callable[[str], None], flags: frozenset[str] | None = None,
                arch: str | None = None) -> dict:
     """int8 against float32 of the bundle in ``folder`` on ``count`` fixed test samples: success
@@ -247,13 +257,7 @@ def check_int8(folder: Path, count: int, log: Callable[[str], None], flags: froz
     report["max_success_drop"] = max(drops)
     report["mean_success_drop"] = float(np.mean(drops))
     report["speedup"] = report["float32"]["encoder_ms_batch1"] / report["int8"]["encoder_ms_batch1"]
-    loses = report["mean_success_drop"] > MAX_INT8_LOSS
-    report["fatal"] = bool(report["cpu"]["int8_kernels"] and loses)
-    if report["cpu"]["int8_kernels"]:
-        report["verdict"] = "auto serves int8 on this CPU kind: " + ("int8 loses too much (fatal)" if loses else "int8 holds")
-    else:
-        report["verdict"] = ("auto serves float32 on this CPU kind (no VNNI or AMX): int8's loss is recorded, not fatal"
-                             + (" (it loses more than a point here)" if loses else ""))
+    report["fatal"], report["verdict"] = int8_verdict(report["mean_success_drop"], report["cpu"]["int8_kernels"])
     report["method"] = INT8_METHOD
     log(f"int8: {report}")
     return report

@@ -267,11 +267,11 @@ def service(bundle):
     assert "make serve BUNDLE_DIR=bundles/mine" in EXERCISED
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("LLGD_")} | {"LLGD_PORT": str(port)}
-    # The float32 bundle, which the README's answers are from: `make bundle` serves int8 only
-    # where int8 holds on the machine, and int8 answers differ (another angle on the ball).
+    # float32 pinned: the README's answers are the float32 graphs', and `auto` would serve
+    # int8 on a CPU with VNNI or AMX (int8 answers differ: another angle on the ball).
+    env["LLGD_PRECISION"] = "float32"
     # -o on the manifest: the bundle is fresh, and a model retrained meanwhile must not re-export it here.
-    float32 = bundle.with_name(bundle.name + "-float32")
-    argv = [*MAKE, "-o", f"{float32}/manifest.json", "serve", f"BUNDLE_DIR={float32}"]
+    argv = [*MAKE, "-o", f"{bundle}/manifest.json", "serve", f"BUNDLE_DIR={bundle}"]
     proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     url = f"http://127.0.0.1:{port}"
@@ -324,7 +324,7 @@ def test_the_api_commands(bundle, service, scene_dir):
     assert set(answer["timing_ms"]) == set(shown["timing_ms"])
     for key in ("found", "image", "prompt", "truncated", "steps", "sampler", "seed"):
         assert answer[key] == shown[key], key
-    assert answer["model"] == shown["model"]  # the float32 bundle's version (the `service` fixture)
+    assert answer["model"] == shown["model"]  # float32, pinned by the `service` fixture
     assert len(answer["grasps"]) == 3  # the README shows one of them
     # The README's numbers are the default model's real answer from its float32 bundle: same
     # seed, same grasps, up to how the float32 kernels round on this CPU.

@@ -73,10 +73,24 @@ def browser(tmp_path_factory):
     driver.quit()
 
 
+# The page is open when the demo's own document has loaded and its script has run. Waited
+# for, not read once: `driver.get` can hand back control while the new document is still
+# being parsed (its title empty for a moment; the suite on 2 workers met it), so the title
+# is asserted only once the document that carries it is complete.
+PAGE_OPEN = ("return document.readyState === 'complete' && document.title === 'LLGD grasp demo'"
+             " && window.llgdDemo !== undefined")
+
+
 def open_page(driver, url: str) -> None:
+    from selenium.common.exceptions import TimeoutException
+
     driver.get(url + "/")
+    try:
+        wait(driver, PAGE_OPEN)
+    except TimeoutException:  # say what is there instead (a 401 body, an error page)
+        raise AssertionError(f"the demo page did not open at {url}/: title {driver.title!r}, "
+                             f"text {driver.execute_script('return document.body && document.body.innerText')!r:.300}") from None
     assert driver.title == "LLGD grasp demo"
-    wait(driver, "return document.readyState === 'complete' && window.llgdDemo !== undefined")
 
 
 def wait(driver, script: str, timeout: float = 60.0):

@@ -1,5 +1,7 @@
 """Export of a tiny model: the bundle round-trips, verifies itself, refuses altered files and
-newer formats, takes dynamic batch sizes, and runs where torch cannot be imported."""
+newer formats, takes dynamic batch sizes, runs where torch cannot be imported, and is the
+same bytes from two exports; its int8 graphs, their report and the service's choice of
+precision on every branch of the rule."""
 
 from __future__ import annotations
 
@@ -14,13 +16,13 @@ import numpy as np
 import pytest
 import torch
 
-from core.manifest import FORMAT_VERSION, BundleError, load_manifest
+from core.manifest import FORMAT_VERSION, BundleError, load_manifest, sha256_of, write_manifest
 from core.schedule import NoiseSchedule
 from export.__main__ import main as export_main
 from model.config import TrainConfig
 from model.networks import LLGD, ModelConfig
 from model.train import save_weights
-from service.runtime import Bundle
+from service.runtime import Bundle, DeviceError, open_served, providers
 
 ROOT = Path(__file__).parents[2]
 TINY = dict(input_size=64, width=8, dim=32, heads=2, fusion_layers=1, condition_dim=32, hidden=32, local_grid=3)
@@ -39,6 +41,22 @@ def bundle_dir(tmp_path_factory) -> Path:
     return out
 
 
+def report_of(bundle: Path) -> dict:
+    """The export's measurements, beside the bundle (``<out>.report.json``)."""
+    return json.loads(bundle.with_name(bundle.name + ".report.json").read_text())
+
+
+INT8_ARGS = ["--quantize", "int8", "--parity-samples", "6", "--int8-samples", "8"]
+
+
+@pytest.fixture(scope="module")
+def int8_dir(bundle_dir) -> Path:
+    """The same checkpoint exported as `make bundle` does: both precisions in one folder."""
+    out = bundle_dir.with_name("both")
+    assert export_main(["--checkpoint", str(bundle_dir.parent / "model.pt"), "--out", str(out), *INT8_ARGS]) == 0
+    return out
+
+
 def test_a_film_model_exports_and_passes_parity(tmp_path):
     """With FiLM, what the networks read of the condition is wider (γ(y) too); the bundle
     carries it through encoder.onnx to the step graphs."""
@@ -50,7 +68,7 @@ def test_a_film_model_exports_and_passes_parity(tmp_path):
     save_weights(tmp_path / "model.pt", model, cfg, {1: [1000.0], 2: [1000.0, 100.0], 3: [1000.0, 300.0, 30.0]}, {"steps": 0, "train_minutes": 0.0, "hardware": "test"})
     out = tmp_path / "bundle"
     assert export_main(["--checkpoint", str(tmp_path / "model.pt"), "--out", str(out), "--parity-samples", "6"]) == 0
-    assert load_manifest(out).parity["passed"]
+    assert report_of(out)["parity"]["passed"]
     enc = Bundle(out).encode([np.zeros((64, 64, 3), np.uint8)], ["pick up the ball"])
     hidden = TINY["hidden"]
     assert enc.consistency.shape == (1, hidden + hidden // 2 + 2) and enc.score.shape == (1, hidden + hidden // 2)
@@ -66,7 +84,7 @@ def test_a_refine_model_exports_and_passes_parity(tmp_path):
     save_weights(tmp_path / "model.pt", model, cfg, {1: [1000.0], 2: [1000.0, 20.0], 3: [1000.0, 300.0, 20.0]}, {"steps": 0, "train_minutes": 0.0, "hardware": "test"})
     out = tmp_path / "bundle"
     assert export_main(["--checkpoint", str(tmp_path / "model.pt"), "--out", str(out), "--parity-samples", "6"]) == 0
-    assert load_manifest(out).parity["passed"]
+    assert report_of(out)["parity"]["passed"]
     enc = Bundle(out).encode([np.zeros((64, 64, 3), np.uint8)], ["pick up the ball"])
     hidden, side = TINY["hidden"], 64 // 4
     assert enc.consistency.shape == (1, hidden + hidden // 2 + 2 + 4 * side * side)
@@ -77,7 +95,9 @@ def test_bundle_holds_the_contract(bundle_dir):
     assert names == {"text.onnx", "encoder.onnx", "consistency.onnx", "score.onnx", "tokenizer.json", "manifest.json"}
     m = load_manifest(bundle_dir)
     assert m.format_version == FORMAT_VERSION and set(m.files) == names - {"manifest.json"}
-    assert m.parity["passed"] and m.parity["random"]["condition"] <= 1e-4 and m.parity["random"]["text_features"] <= 1e-4
+    assert m.parity == {} and m.int8 is None and m.version == "0.3.0"  # no measurement, no precision suffix
+    parity = report_of(bundle_dir)["parity"]
+    assert parity["passed"] and parity["random"]["condition"] <= 1e-4 and parity["random"]["text_features"] <= 1e-4
     assert m.graphs["text"].outputs == ["text_features"] and "text_features" in m.graphs["encoder"].inputs
     assert m.time_points[3] == [1000.0, 300.0, 30.0] and m.preprocess.input_size == 64
     tok = json.loads((bundle_dir / "tokenizer.json").read_text())
@@ -114,7 +134,7 @@ def test_one_condition_row_is_broadcast_over_the_batch(bundle_dir, batch):
     shared = b.sample(enc.consistency, "consistency", 3, np.random.default_rng(0), batch)
     repeated = b.sample(np.repeat(enc.consistency, batch, 0), "consistency", 3, np.random.default_rng(0))
     np.testing.assert_allclose(shared, repeated, atol=1e-5)
-    random = b.manifest.parity["random"]
+    random = report_of(bundle_dir)["parity"]["random"]
     assert max(random["x0_shared"], random["score_shared_relative"], random["condition_features_relative"]) <= 1e-4
 
 
@@ -178,7 +198,7 @@ def test_the_bundle_runs_without_torch(bundle_dir):
                     raise ImportError("blocked: " + name)
         sys.meta_path.insert(0, Block())
         import numpy as np
-        from service.runtime import Bundle
+        from service.runtime import Bundle, DeviceError, open_served, providers
         b = Bundle({str(bundle_dir)!r})
         enc = b.encode([np.full((60, 90, 3), 120, np.uint8)], ["grasp the mug"])
         x0 = b.sample(enc.consistency, "consistency", 3, np.random.default_rng(0))
@@ -191,71 +211,117 @@ def test_the_bundle_runs_without_torch(bundle_dir):
     assert proc.stdout.strip() == "ok True"
 
 
-def test_int8_graphs_are_quantized_and_stay_close(bundle_dir, tmp_path):
-    """quantize_graphs: MiniLM's MatMuls dynamically, the image encoder's convolutions
-    statically (calibrated on training samples); the int8 bundle verifies and runs, and its
-    condition stays near float32's on a real scene."""
+def test_two_exports_of_one_checkpoint_are_the_same_bytes(int8_dir, tmp_path):
+    """`make bundle` twice gives the same files: a second export of the checkpoint, in a
+    process of its own (another hash seed, fresh ONNX exporter state), int8 graphs,
+    calibration and start-up check included; only the report beside it may differ."""
+    out = tmp_path / "again"
+    proc = subprocess.run([sys.executable, "-m", "export", "--checkpoint", str(int8_dir.parent / "model.pt"), "--out", str(out),
+                           *INT8_ARGS], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first = {p.name: sha256_of(p) for p in sorted(int8_dir.iterdir())}
+    second = {p.name: sha256_of(p) for p in sorted(out.iterdir())}
+    assert first == second
+    assert {"text.int8.onnx", "encoder.int8.onnx", "int8_check.npz", "manifest.json"} <= set(first)
+    assert report_of(out)["parity"]["passed"] and not (out / "again.report.json").exists()  # beside, not inside
+
+
+def test_int8_graphs_are_quantized_beside_the_float32_ones(int8_dir, bundle_dir):
+    """One folder, both precisions: the int8 text and encoder graphs (MiniLM's MatMuls
+    dynamically, the image encoder's convolutions statically), hashed in the manifest with
+    the check file; the float32 files are those of a float32-only export; one version."""
     import onnx
 
-    from export.parity import quantize_graphs
-    from model.data.synthetic import SyntheticDataset
-    from core.manifest import sha256_of, write_manifest
+    m = load_manifest(int8_dir)
+    assert m.int8 is not None and m.int8.graphs == {"text": "text.int8.onnx", "encoder": "encoder.int8.onnx"}
+    assert set(m.files) == {p.name for p in int8_dir.iterdir()} - {"manifest.json"}
+    assert m.version == load_manifest(bundle_dir).version == "0.3.0"
+    float32 = load_manifest(bundle_dir).files
+    assert {k: v for k, v in m.files.items() if k in float32} == float32
+    ops = {name: {n.op_type for n in onnx.load(str(int8_dir / name)).graph.node} for name in m.int8.graphs.values()}
+    assert "MatMulInteger" in ops["text.int8.onnx"] or "DynamicQuantizeMatMul" in ops["text.int8.onnx"]
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops["encoder.int8.onnx"]
+    from core.precision import INT8_CHECK_TOLERANCE
 
-    copy = tmp_path / "int8"
-    copy.mkdir()
-    for p in bundle_dir.iterdir():
-        (copy / p.name).write_bytes(p.read_bytes())
-    assert quantize_graphs(bundle_dir, copy) == ["text.onnx", "encoder.onnx"]
-    ops = {name: {n.op_type for n in onnx.load(str(copy / name)).graph.node} for name in ("text.onnx", "encoder.onnx")}
-    assert "MatMulInteger" in ops["text.onnx"] or "DynamicQuantizeMatMul" in ops["text.onnx"]
-    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops["encoder.onnx"]
-    m = load_manifest(bundle_dir)
-    write_manifest(copy, m.model_copy(update={"files": dict(m.files) | {n: sha256_of(copy / n) for n in ("text.onnx", "encoder.onnx")}}))
+    assert m.int8.check.tolerance == INT8_CHECK_TOLERANCE and m.int8.check.file == "int8_check.npz"
+    with np.load(int8_dir / m.int8.check.file) as data:
+        assert {"image", "input_ids", "attention_mask", *m.int8.check.outputs} == set(data.files)
+
+
+def test_int8_stays_close_and_its_report_names_the_cpu(int8_dir):
+    from model.data.synthetic import SyntheticDataset
+
     s = SyntheticDataset("test_seen", 1)[0]
-    f32, i8 = Bundle(bundle_dir).encode([s.image], [s.prompt]), Bundle(copy).encode([s.image], [s.prompt])
+    f32 = Bundle(int8_dir).encode([s.image], [s.prompt])
+    i8 = Bundle(int8_dir, precision="int8").encode([s.image], [s.prompt])
     a, b = f32.condition.ravel(), i8.condition.ravel()
     cosine = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
     assert not np.array_equal(a, b) and cosine > 0.95, cosine  # changed by rounding, not broken
-
-
-def test_quantize_int8_serves_int8_where_it_holds_and_float32_where_not(bundle_dir, tmp_path):
-    """`make bundle`'s form: <out>-float32 gets the float32 bundle, the int8 one is measured
-    against it, and --out gets int8 when the report holds, else a copy of float32 with the
-    int8 one kept at <out>-int8 (this tiny model's report may go either way here)."""
-    out = tmp_path / "served"
-    checkpoint = bundle_dir.parent / "model.pt"
-    assert export_main(["--checkpoint", str(checkpoint), "--out", str(out), "--quantize", "int8", "--parity-samples", "8",
-                        "--int8-samples", "8"]) == 0
-    f32 = load_manifest(tmp_path / "served-float32")
-    assert f32.parity["passed"]
-    served = load_manifest(out)
-    int8_dir = tmp_path / "served-int8"
-    holds = "int8" in served.parity
-    i8 = served if holds else load_manifest(int8_dir)
-    report = i8.parity["int8"]
-    assert report["holds"] == holds and int8_dir.exists() != holds
-    assert i8.version == f32.version + "-int8"
-    assert set(report) >= {"float32", "int8", "max_success_drop", "mean_success_drop", "speedup", "holds"}
+    report = report_of(int8_dir)["int8"]
     assert set(report["int8"]) == {"encoder_ms_batch1", "success_1", "success_3", "success_10"} and report["samples"] == 8
-    if not holds:
-        assert served == f32  # the float32 bundle, files and all
-    assert Bundle(out).encode([np.full((60, 90, 3), 120, np.uint8)], ["grasp the mug"]).condition.shape == (1, i8.condition_size)
+    assert set(report["cpu"]) == {"instruction_set", "arch", "int8_kernels"} and isinstance(report["fatal"], bool)
+    assert max(report["startup_check_deviation"].values()) <= load_manifest(int8_dir).int8.check.tolerance
 
 
-@pytest.mark.parametrize("holds", [True, False])
-def test_place_served_puts_the_chosen_bundle_at_out(bundle_dir, tmp_path, holds):
-    """Both outcomes of the int8 report, on a real float32 bundle and its int8 quantization."""
-    from export.bundle import place_served
-    from export.parity import quantize_graphs
+@pytest.mark.parametrize("kernels,drop,fatal", [(True, 0.02, True), (True, 0.005, False), (False, 0.05, False), (False, 0.0, False)])
+def test_int8_loss_is_fatal_only_where_auto_would_serve_int8(kernels, drop, fatal):
+    from export.parity import int8_verdict
 
-    int8 = tmp_path / "int8"
-    shutil.copytree(bundle_dir, int8)
-    quantize_graphs(bundle_dir, int8)
-    out = tmp_path / "served"
-    out.mkdir()
-    (out / "stale.onnx").write_bytes(b"from an earlier export")
-    assert place_served(bundle_dir, int8, out, holds) == ("int8" if holds else "float32")
-    assert not (out / "stale.onnx").exists() and int8.exists() != holds
-    served, float32 = ((folder / "text.onnx").read_bytes() for folder in (out, bundle_dir))
-    assert (served != float32) if holds else (served == float32)
-    assert (bundle_dir / "manifest.json").is_file()  # the float32 bundle stays where it was
+    assert int8_verdict(drop, kernels)[0] is fatal
+
+
+def test_int8_is_refused_from_a_float32_only_bundle(bundle_dir):
+    with pytest.raises(BundleError, match="no int8 graphs.*--quantize int8"):
+        Bundle(bundle_dir, precision="int8")
+
+
+AVX2 = frozenset({"sse4_2", "avx", "avx2", "fma"})
+VNNI = AVX2 | {"avx512f", "avx512_vnni"}
+AMX = VNNI | {"amx_tile", "amx_int8", "amx_bf16"}
+
+
+@pytest.mark.parametrize("requested,flags,arch,served", [
+    ("auto", AVX2, "x86_64", "float32"),  # AVX2 only: int8 saturates and loses points
+    ("auto", frozenset(), "x86_64", "float32"),  # flags unknown
+    ("auto", VNNI, "x86_64", "int8"),
+    ("auto", AMX, "x86_64", "int8"),
+    ("auto", frozenset({"fp", "asimd", "asimddp"}), "aarch64", "float32"),  # another architecture
+    ("float32", AMX, "x86_64", "float32"),
+    ("int8", AVX2, "x86_64", "int8"),  # asked for: served, no check
+])
+def test_the_service_opens_the_precision_the_rule_picks(int8_dir, requested, flags, arch, served):
+    bundle, choice = open_served(int8_dir, requested, "cpu", 1, flags, arch)
+    assert bundle.precision == choice.precision == served
+    assert choice.check == (requested == "auto" and served == "int8")
+    if choice.check:
+        assert "start-up check passed" in choice.reason
+
+
+def test_auto_on_a_float32_only_bundle_serves_float32(bundle_dir):
+    bundle, choice = open_served(bundle_dir, "auto", "cpu", 1, VNNI, "x86_64")
+    assert bundle.precision == "float32" and "no int8 graphs" in choice.reason
+
+
+def test_a_failing_start_up_check_falls_back_to_float32_and_says_so(int8_dir, tmp_path):
+    """Shipped float32 outputs the int8 graphs do not reproduce (here: altered, the manifest's
+    hash updated, as a bundle whose int8 kernels misbehave on the serving CPU would look)."""
+    from export.bundle import write_arrays
+
+    copy = tmp_path / "bundle"
+    shutil.copytree(int8_dir, copy)
+    m = load_manifest(copy)
+    with np.load(copy / m.int8.check.file) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["condition"] = arrays["condition"] + 2.0 * (1 + np.abs(arrays["condition"]).max())
+    write_arrays(copy / m.int8.check.file, arrays)
+    write_manifest(copy, m.model_copy(update={"files": m.files | {m.int8.check.file: sha256_of(copy / m.int8.check.file)}}))
+    bundle, choice = open_served(copy, "auto", "cpu", 1, VNNI, "x86_64")
+    assert bundle.precision == choice.precision == "float32"
+    assert "start-up check failed" in choice.reason and "condition" in choice.reason and "serving float32" in choice.reason
+
+
+def test_cuda_is_refused_where_onnx_runtime_has_no_cuda_provider():
+    assert providers("cpu", ["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    assert providers("cuda", ["CUDAExecutionProvider", "CPUExecutionProvider"]) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    with pytest.raises(DeviceError, match="no CUDA execution provider.*serve-gpu"):
+        providers("cuda", ["AzureExecutionProvider", "CPUExecutionProvider"])
