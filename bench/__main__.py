@@ -26,7 +26,7 @@ PLOTS = ROOT / "docs" / "benchmarks"
 
 
 def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
-    """Export ``bundle`` (the served one: int8 where it holds) and its float32 source again
+    """Export ``bundle`` (both precisions in one folder) again
     unless both are of ``checkpoint`` and of this software's format; returns what was done."""
     from core.manifest import FORMAT_VERSION, sha256_of
 
@@ -39,7 +39,7 @@ def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
         return m.get("format_version") == FORMAT_VERSION and m.get("training", {}).get("checkpoint_sha256") == digest
 
     if current(manifest) and current(float32):
-        return "up to date with models/default/model.pt (and its float32 source)"
+        return "up to date with models/default/model.pt"
     cmd = [sys.executable, "-m", "export", "--checkpoint", str(checkpoint), "--out", str(bundle), "--quantize", "int8"]
     if evaluation.is_file():
         cmd += ["--evaluation", str(evaluation)]
@@ -238,8 +238,9 @@ def write_docs(r: dict, meta: dict) -> None:
         "the service has not seen, every request (the text encoder runs). Stage columns are the medians of the server's "
         "own `timing_ms`; *total* is the server's whole time for the request; *server other* is total minus the four "
         "stages (parsing the body, the queue, the hand-off to a worker thread, the JSON); *outside server* is the "
-        "client's time minus total (HTTP, loopback, the client). The int8 rows serve the default bundle `bundles/default` "
-        "(`make bundle`), the float32 rows its float32 source `bundles/default-float32` (table 3). *lean*: one "
+        "client's time minus total (HTTP, loopback, the client). Every row names its precision: the default bundle "
+        "`bundles/default` (`make bundle`, both precisions) served with `LLGD_PRECISION=int8` or `float32` pinned "
+        f"(`auto` serves {r['http'].get('label', 'float32')} on this CPU). *lean*: one "
         "keep-alive HTTP/1.1 connection on a plain socket, the multipart body built by hand and the answer read by its "
         "Content-Length (`bench.common.LeanClient`), the cost of a client in C or of wrk, so the table measures the "
         "service; *httpx*: "

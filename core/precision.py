@@ -3,9 +3,9 @@
 A bundle exported with ``--quantize int8`` carries both precisions of the two encoder
 graphs (docs/export.md). Whether int8 pays, and how close it stays to float32, depends on
 ONNX Runtime's int8 kernels on the CPU that runs it: with VNNI (AVX-512 VNNI or AVX-VNNI)
-or AMX they multiply uint8 by int8 exactly; on AVX2 alone they saturate 16-bit sums
-(``vpmaddubsw``), and the default model lost 1.9-2.9 points of success there against
-~0.2 with VNNI (docs/export.md). So ``auto`` serves int8 only where those kernels exist,
+or AMX they sum uint8 x int8 products in 32 bits; on AVX2 alone they go through 16-bit
+sums (``vpmaddubsw``), and int8 lost points of success there (2.9 for an earlier model,
+docs/export.md has the default model's) against ~0.2 with VNNI. So ``auto`` serves int8 only where those kernels exist,
 and only after the bundle's own start-up check agrees (``INT8_CHECK_TOLERANCE``). The rule
 takes the flags as input, so every branch is tested on any machine; export and service
 read it from here (the export's int8 verdict is fatal only where this rule would serve it).
@@ -27,8 +27,8 @@ INT8_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 # check inputs, relative to each output's scale (max |a - b| / (1 + max |b|)). A fixed number
 # of this code, written into the manifest by the export: never measured at a build. The
 # default model's int8 deviates by 0.15 (the condition; 0.11 what the networks read of it)
-# on an AVX2-only EPYC (docs/export.md), where the kernels saturate and int8 loses points;
-# with exact VNNI/AMX kernels the rounding alone is left. The check is there to catch an int8
+# on an AVX2-only EPYC (docs/export.md), where int8 loses points; with VNNI/AMX kernels
+# less is expected (not measured: no such CPU was at hand). The check is there to catch an int8
 # that is broken on the serving machine (a kernel, a runtime, a mismatched file): off by O(1).
 INT8_CHECK_TOLERANCE = 0.25
 

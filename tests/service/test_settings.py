@@ -28,6 +28,7 @@ def test_defaults():
     assert (s.max_concurrency, s.max_queue, s.hypotheses, s.default_steps) == (2, 16, 16, 3)
     assert s.min_presence == 0.5 and s.api_key is None and s.log_level == "INFO"
     assert s.onnx_threads == max(1, available_cores() // 2)
+    assert (s.precision, s.device, s.read_timeout, s.idle_timeout) == ("auto", "cpu", 30.0, 5.0)
 
 
 def test_environment_variables_are_read(monkeypatch):
@@ -55,6 +56,10 @@ def test_environment_variables_are_read(monkeypatch):
         ("LLGD_LOG_LEVEL", "chatty"),
         ("LLGD_HYPOTHESES", "0"),
         ("LLGD_API_KEY", "  "),
+        ("LLGD_PRECISION", "bf16"),
+        ("LLGD_DEVICE", "tpu"),
+        ("LLGD_READ_TIMEOUT", "0"),
+        ("LLGD_IDLE_TIMEOUT", "-1"),
     ],
 )
 def test_a_wrong_value_is_refused_naming_the_variable(monkeypatch, name, value):
@@ -93,3 +98,24 @@ def test_unknown_llgd_variables_are_reported(monkeypatch):
     monkeypatch.setenv("LLGD_MAX_CONCURENCY", "4")  # sic
     monkeypatch.setenv("LLGD_PORT", "8001")
     assert unknown_variables() == ["LLGD_MAX_CONCURENCY"]
+
+
+def test_int8_on_cuda_is_refused_in_one_line(monkeypatch):
+    monkeypatch.setenv("LLGD_DEVICE", "CUDA")
+    monkeypatch.setenv("LLGD_PRECISION", "int8")
+    with pytest.raises(SettingsError) as err:
+        load_settings()
+    assert "LLGD_PRECISION=int8 with LLGD_DEVICE=cuda" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_python_m_service_refuses_cuda_where_onnx_runtime_has_none(tmp_path):
+    """This ONNX Runtime (the serve extra's, CPU only) has no CUDA provider: the start stops
+    with one line naming the serve-gpu extra, before any model is loaded."""
+    import onnxruntime
+
+    if "CUDAExecutionProvider" in onnxruntime.get_available_providers():
+        pytest.skip("this ONNX Runtime has CUDA")
+    proc = run_service({"LLGD_BUNDLE_DIR": str(tmp_path), "LLGD_DEVICE": "cuda"})
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "LLGD_DEVICE=cuda" in lines[0] and "serve-gpu" in lines[0], proc.stderr

@@ -32,6 +32,9 @@ def test_slow_and_idle_clients_are_closed_and_hold_nothing(bundle_dir, tmp_path,
                         LLGD_MAX_CONCURRENCY="2", LLGD_MAX_QUEUE="4")
     slow = None
     try:
+        # the start says which precision it serves and why (a float32-only bundle here)
+        chosen = [line for line in server.lines() if line.get("msg") == "precision"]
+        assert len(chosen) == 1 and chosen[0]["precision"] == "float32" and "no int8 graphs" in chosen[0]["reason"], chosen
         with httpx.Client(base_url=server.url, timeout=30) as client:
             def p50() -> float:
                 walls = []
