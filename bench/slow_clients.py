@@ -27,7 +27,7 @@ HEAD = (b"POST /grasp HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/for
 @dataclass
 class Held:
     sock: socket.socket
-    kind: str  # "trickle", "idle" or "header-trickle"
+    kind: str  # "trickle", "idle", "header-trickle" or "blank-lines" (CRLF a second, which begins no request)
     opened: float
     closed: float | None = None  # monotonic time the server closed it
     answer: bytes = b""
@@ -44,6 +44,7 @@ class SlowClients:
     trickle: int = 64
     idle: int = 64
     header_trickle: int = 0
+    blank_lines: int = 0
     limit: float = 120.0
     held: list[Held] = field(default_factory=list)
 
@@ -53,7 +54,8 @@ class SlowClients:
 
     def start(self) -> "SlowClients":
         now = time.monotonic()
-        for kind, count in (("trickle", self.trickle), ("idle", self.idle), ("header-trickle", self.header_trickle)):
+        for kind, count in (("trickle", self.trickle), ("idle", self.idle), ("header-trickle", self.header_trickle),
+                            ("blank-lines", self.blank_lines)):
             for _ in range(count):
                 sock = socket.create_connection(("127.0.0.1", self.port), timeout=5)
                 if kind == "trickle":
@@ -115,7 +117,7 @@ class SlowClients:
             h.closed = time.monotonic()
 
     def _send_byte(self, h: Held) -> None:
-        byte = HEAD[h.sent:h.sent + 1] if h.kind == "header-trickle" else b"-"
+        byte = {"header-trickle": HEAD[h.sent:h.sent + 1], "blank-lines": b"\r\n"}.get(h.kind, b"-")
         try:
             h.sock.send(byte)
             h.sent += 1

@@ -45,8 +45,10 @@ class DeadlineProtocol(HttpToolsProtocol):
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self._deadline: asyncio.TimerHandle | None = None
+        self._idle: asyncio.TimerHandle | None = None
         self._request_open = False  # between a request's first byte and its last
-        self._idle: asyncio.TimerHandle | None = self.loop.call_later(self.idle_timeout, self._on_idle)
+        self._idle_since = self.loop.time()
+        self._arm_idle()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_timers()
@@ -57,6 +59,22 @@ class DeadlineProtocol(HttpToolsProtocol):
             self._idle.cancel()
             self._idle = None
         super().data_received(data)
+        # Bytes that began no request (the blank lines HTTP allows before one) do not extend
+        # the silence: the idle deadline still counts from when the connection went idle.
+        # (uvicorn's own keep-alive timer is cancelled by any byte, so it is not enough.)
+        if not self._request_open and self._between_requests():
+            self._arm_idle()
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        self._idle_since = self.loop.time()
+
+    def _between_requests(self) -> bool:
+        return self.cycle is None or self.cycle.response_complete
+
+    def _arm_idle(self) -> None:
+        if not self.transport.is_closing():
+            self._idle = self.loop.call_at(self._idle_since + self.idle_timeout, self._on_idle)
 
     # the parser's callbacks: a request begins, and ends
     def on_message_begin(self) -> None:
@@ -83,7 +101,7 @@ class DeadlineProtocol(HttpToolsProtocol):
 
     def _on_idle(self) -> None:
         self._idle = None
-        if not self._request_open and (self.cycle is None or self.cycle.response_complete) and not self.transport.is_closing():
+        if not self._request_open and self._between_requests() and not self.transport.is_closing():
             self.transport.close()
 
     def _on_deadline(self) -> None:

@@ -1,6 +1,7 @@
 """Slow and idle clients against a real ``python -m service`` (service/server.py): 64
 connections that send a request's headers and then a body byte a second, 64 that send
-nothing and a few that send their headers a byte a second. None of them holds a compute
+nothing, a few that send their headers a byte a second and a few that send a blank line a
+second (which begins no request). None of them holds a compute
 slot or a queue place; good requests are answered meanwhile; the idle ones are closed
 after LLGD_IDLE_TIMEOUT, the trickling ones answered 408 at LLGD_READ_TIMEOUT from their
 first byte and closed. Short timeouts here (the defaults are 30 s and 5 s); every wait is
@@ -46,20 +47,22 @@ def test_slow_and_idle_clients_are_closed_and_hold_nothing(bundle_dir, tmp_path,
                 return sorted(walls)[len(walls) // 2] * 1e3
 
             unloaded = p50()
-            slow = SlowClients(server.port, trickle=64, idle=64, header_trickle=4, limit=READ + 30).start()
+            slow = SlowClients(server.port, trickle=64, idle=64, header_trickle=4, blank_lines=4, limit=READ + 30).start()
             time.sleep(0.5)
-            loaded = p50()  # good requests are served while 132 slow connections are held
+            loaded = p50()  # good requests are served while 136 slow connections are held
             metrics = client.get("/metrics").text
             # none of the slow connections has a compute slot or a queue place
             assert live.metric(metrics, "llgd_inference_running") == 0 and live.metric(metrics, "llgd_inference_queued") == 0
         assert slow.wait_closed(READ + 15), f"{slow.open()} slow connections still open"
-        idle, trickle, headers = (slow.seconds_to_close(k) for k in ("idle", "trickle", "header-trickle"))
+        idle, trickle, headers, blank = (slow.seconds_to_close(k) for k in ("idle", "trickle", "header-trickle", "blank-lines"))
         print(json.dumps({"p50_ms_unloaded": round(unloaded, 1), "p50_ms_loaded": round(loaded, 1),
                           "idle_closed_s": [round(idle[0], 1), round(idle[-1], 1)],
                           "trickle_closed_s": [round(trickle[0], 1), round(trickle[-1], 1)]}))
         assert len(idle) == 64 and len(trickle) == 64 and len(headers) == 4
         # idle: closed by the idle timer, long before the read deadline
         assert all(IDLE - 0.2 <= s < READ for s in idle), idle
+        # blank lines begin no request: they do not extend the silence
+        assert len(blank) == 4 and all(IDLE - 0.2 <= s < READ for s in blank), blank
         # trickling bodies: a 408 in the API's error format, from the Gate
         for h in (h for h in slow.held if h.kind == "trickle"):
             assert status_of(h.answer) == 408, h.answer[:300]
