@@ -53,7 +53,10 @@ def free_port() -> int:
 def serve(bundle: Path, **env: str) -> Iterator[str]:
     """``python -m service`` on ``bundle`` at a free loopback port, until ready -> its URL."""
     port = free_port()
-    environ = os.environ | {"LLGD_BUNDLE_DIR": str(bundle), "LLGD_PORT": str(port), "LLGD_LOG_LEVEL": "WARNING"} | env
+    # float32 pinned: a reused LLGD_TEST_DEFAULT_BUNDLE from `make bundle` holds int8 too, and
+    # the docs' pictures and answers are float32's
+    environ = os.environ | {"LLGD_BUNDLE_DIR": str(bundle), "LLGD_PORT": str(port), "LLGD_LOG_LEVEL": "WARNING",
+                            "LLGD_PRECISION": "float32"} | env
     proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=environ,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"

@@ -36,7 +36,8 @@ def server(default_bundle):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = os.environ | {"LLGD_BUNDLE_DIR": str(default_bundle), "LLGD_PORT": str(port)}
+    # float32 pinned: the success bar below is float32's (auto serves int8 on a VNNI or AMX CPU)
+    env = os.environ | {"LLGD_BUNDLE_DIR": str(default_bundle), "LLGD_PORT": str(port), "LLGD_PRECISION": "float32"}
     proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
