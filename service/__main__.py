@@ -20,6 +20,9 @@ from types import FrameType
 
 import uvicorn
 
+from core.manifest import BundleError, load_manifest
+from core.precision import choose
+
 from .app import Service, create_app
 from .logs import LOG, configure
 from .runtime import DeviceError, providers
@@ -66,6 +69,14 @@ def main() -> int:
 
         providers(settings.device, onnxruntime.get_available_providers())
     except DeviceError as exc:
+        print(f"llgd service: {exc}", file=sys.stderr)
+        return 2
+    try:  # LLGD_PRECISION=int8 of a float32-only bundle: refused in one line too
+        has_int8 = load_manifest(settings.bundle_dir, verify=False).int8 is not None
+        choose(settings.precision, settings.device, frozenset(), "", has_int8)  # forced choices do not read the flags
+    except BundleError:
+        pass  # a broken bundle: the load says why (/readyz stays 503 with the reason)
+    except ValueError as exc:
         print(f"llgd service: {exc}", file=sys.stderr)
         return 2
     configure(settings.log_level)

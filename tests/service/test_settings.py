@@ -119,3 +119,10 @@ def test_python_m_service_refuses_cuda_where_onnx_runtime_has_none(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "LLGD_DEVICE=cuda" in lines[0] and "serve-gpu" in lines[0], proc.stderr
+
+
+def test_python_m_service_refuses_int8_of_a_float32_only_bundle(bundle_dir):
+    proc = run_service({"LLGD_BUNDLE_DIR": str(bundle_dir), "LLGD_PRECISION": "int8"})
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no int8 graphs" in lines[0] and "--quantize int8" in lines[0], proc.stderr
