@@ -14,6 +14,8 @@ checks the two agree on 3, 3.0 and 3.5).
 from __future__ import annotations
 
 import importlib.util
+import json
+import re
 import sys
 from collections import Counter
 from datetime import timedelta
@@ -75,21 +77,51 @@ def declared_operations() -> list[tuple[str, str, str]]:
     return out
 
 
+def _as_text(value) -> str:
+    return value if isinstance(value, str) else json.dumps(value) if isinstance(value, (dict, list, bool)) or value is None else str(value)
+
+
+def _valid_as_sent(case, components: dict) -> bool:
+    """Whether a "negative" case is in fact valid as the server receives it, so that no
+    server could refuse it: form encoding writes a list of no items as no part and of one
+    item as that item (schemathesis' negative ``steps: []`` arrives as no steps), and
+    schemathesis' negation of the body's ``if``/``then``/``else`` (the sampler's bound on
+    steps) can drop a field that only the ``if`` names. The body is checked as sent against
+    the document's own schema."""
+    import jsonschema_rs
+
+    body = case.body
+    if not isinstance(body, dict):
+        return False
+    name = "GraspMultipart" if case.media_type == "multipart/form-data" else "GraspJSON"
+    if name == "GraspMultipart":  # every part is text on the wire, an object or list as its JSON
+        body = {k: (v[0] if len(v) == 1 else None) if isinstance(v, list) else v for k, v in body.items()}
+        body = {k: ("" if k == "image" else _as_text(v)) for k, v in body.items() if v is not None}  # image: format binary
+        # the integers' text is read as the integer it spells (service/bodies.py)
+        body = {k: int(v.strip().split(".")[0]) if k in ("steps", "num_grasps", "seed")
+                and re.fullmatch(r"\s*[+-]?[0-9]{1,40}(\.0*)?\s*", v) else v for k, v in body.items()}
+    schema = dict(components[name]) | {"components": {"schemas": components}}
+    return jsonschema_rs.validator_for(schema).is_valid(body)  # its $refs resolve in the bundled components
+
+
 # schemathesis' own pytest plugin (``schema.parametrize``, ``from_fixture``) does not run
 # under pytest 9, so its strategies are driven with Hypothesis directly: the same cases.
 @pytest.mark.parametrize("method,path,mode", declared_operations())
-def test_every_operation_against_its_schema(api_schema, method, path, mode):
-    from hypothesis import given
+def test_every_operation_against_its_schema(api_schema, served, method, path, mode):
+    from hypothesis import given, reject
 
     from schemathesis import GenerationMode
 
     operation = api_schema[path][method]
+    components = httpx.get(served.url + "/openapi.json").json()["components"]["schemas"]
     seen: list[tuple[int, str | None]] = []
 
     @given(case=operation.as_strategy(generation_mode=GenerationMode(mode)))
     @settings(max_examples=EXAMPLES, deadline=timedelta(seconds=10), derandomize=True, database=None,
               suppress_health_check=list(HealthCheck))
     def fuzz(case) -> None:
+        if mode == "negative" and method == "POST" and _valid_as_sent(case, components):
+            reject()  # not negative as sent: no server could tell
         response = case.call_and_validate(checks=CHECKS, timeout=30)
         seen.append((response.status_code, case.media_type))
 
