@@ -26,7 +26,7 @@ PLOTS = ROOT / "docs" / "benchmarks"
 
 
 def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
-    """Export ``bundle`` (the served one: int8 where it holds) and its float32 source again
+    """Export ``bundle`` (both precisions in one folder) again
     unless both are of ``checkpoint`` and of this software's format; returns what was done."""
     from core.manifest import FORMAT_VERSION, sha256_of
 
@@ -39,7 +39,7 @@ def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
         return m.get("format_version") == FORMAT_VERSION and m.get("training", {}).get("checkpoint_sha256") == digest
 
     if current(manifest) and current(float32):
-        return "up to date with models/default/model.pt (and its float32 source)"
+        return "up to date with models/default/model.pt"
     cmd = [sys.executable, "-m", "export", "--checkpoint", str(checkpoint), "--out", str(bundle), "--quantize", "int8"]
     if evaluation.is_file():
         cmd += ["--evaluation", str(evaluation)]
@@ -49,13 +49,14 @@ def fresh_bundle(bundle: Path, checkpoint: Path, evaluation: Path) -> str:
 
 
 def float32_of(bundle: Path) -> Path:
-    """The float32 bundle that ``make bundle``'s int8 one was quantized from."""
-    return bundle.with_name(bundle.name + "-float32")
+    """The bundle whose float32 graphs are measured: ``make bundle``'s one folder holds both
+    precisions (the service picks one, LLGD_PRECISION; the benchmarks pin it)."""
+    return bundle
 
 
 def int8_of(bundle: Path) -> Path:
-    """``make bundle``'s int8 bundle: the served one, or beside it where int8 did not hold."""
-    return bundle if precision(bundle) == "int8" else bundle.with_name(bundle.name + "-int8")
+    """The bundle whose int8 graphs are measured: the same folder."""
+    return bundle
 
 
 def served(r: dict) -> str:
@@ -237,8 +238,9 @@ def write_docs(r: dict, meta: dict) -> None:
         "the service has not seen, every request (the text encoder runs). Stage columns are the medians of the server's "
         "own `timing_ms`; *total* is the server's whole time for the request; *server other* is total minus the four "
         "stages (parsing the body, the queue, the hand-off to a worker thread, the JSON); *outside server* is the "
-        "client's time minus total (HTTP, loopback, the client). The int8 rows serve the default bundle `bundles/default` "
-        "(`make bundle`), the float32 rows its float32 source `bundles/default-float32` (table 3). *lean*: one "
+        "client's time minus total (HTTP, loopback, the client). Every row names its precision: the default bundle "
+        "`bundles/default` (`make bundle`, both precisions) served with `LLGD_PRECISION=int8` or `float32` pinned "
+        f"(`auto` serves {r['http'].get('label', 'float32')} on this CPU). *lean*: one "
         "keep-alive HTTP/1.1 connection on a plain socket, the multipart body built by hand and the answer read by its "
         "Content-Length (`bench.common.LeanClient`), the cost of a client in C or of wrk, so the table measures the "
         "service; *httpx*: "
@@ -325,7 +327,9 @@ def main(argv: list[str] | None = None) -> int:
         ("accuracy", lambda: accuracy.run(args.bundle, args.evaluation, requests=10 if q else 40)),
         ("http", lambda: __import__("bench.http_latency", fromlist=["run"]).run(
             args.bundle, requests=30 if q else 120, label=precision(args.bundle),
-            also={"float32": float32} if (float32 / "manifest.json").is_file() else None, also_steps=(3, 10))),
+            also={other: args.bundle for other in ("float32", "int8") if other != precision(args.bundle)
+                  and (other == "float32" or json.loads((args.bundle / "manifest.json").read_text()).get("int8"))},
+            also_steps=(3, 10))),
         ("denoise", lambda: denoise.run(args.bundle, repeats=10 if q else 40)),
         ("engines", lambda: engines.run(float32, int8_of(args.bundle), args.checkpoint, repeats=15 if q else 60, samples=40 if q else 1800)),
         ("tuning", lambda: tuning.run(args.bundle, repeats=15 if q else 40, seconds=2.0 if q else 4.0)),

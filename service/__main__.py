@@ -20,8 +20,13 @@ from types import FrameType
 
 import uvicorn
 
+from core.manifest import BundleError, load_manifest
+from core.precision import choose
+
 from .app import Service, create_app
 from .logs import LOG, configure
+from .runtime import DeviceError, providers
+from .server import DeadlineProtocol
 from .settings import SettingsError, available_cores, load_settings, unknown_variables
 
 
@@ -59,6 +64,21 @@ def main() -> int:
         print(f"llgd service: invalid setting: LLGD_BUNDLE_DIR={str(settings.bundle_dir)!r}: no such folder; "
               "build the default bundle with `make bundle` or point LLGD_BUNDLE_DIR at one", file=sys.stderr)
         return 2
+    try:  # LLGD_DEVICE=cuda without CUDA: refused here, in one line, not after the start
+        import onnxruntime
+
+        providers(settings.device, onnxruntime.get_available_providers())
+    except DeviceError as exc:
+        print(f"llgd service: {exc}", file=sys.stderr)
+        return 2
+    try:  # LLGD_PRECISION=int8 of a float32-only bundle: refused in one line too
+        has_int8 = load_manifest(settings.bundle_dir, verify=False).int8 is not None
+        choose(settings.precision, settings.device, frozenset(), "", has_int8)  # forced choices do not read the flags
+    except BundleError:
+        pass  # a broken bundle: the load says why (/readyz stays 503 with the reason)
+    except ValueError as exc:
+        print(f"llgd service: {exc}", file=sys.stderr)
+        return 2
     configure(settings.log_level)
     for name in unknown_variables():
         LOG.warning("ignoring an environment variable that is no setting", extra={"fields": {"variable": name}})
@@ -75,6 +95,10 @@ def main() -> int:
         log_config=None,  # logs.configure already routes uvicorn's loggers to JSON
         access_log=False,  # the Gate writes one richer line per request
         timeout_graceful_shutdown=math.ceil(settings.grace_seconds),
+        # slow and idle clients (service/server.py); uvicorn's own keep-alive timer is the
+        # idle time between two requests of a connection
+        http=DeadlineProtocol.with_timeouts(settings.read_timeout, settings.idle_timeout),
+        timeout_keep_alive=settings.idle_timeout,  # type: ignore[arg-type]  (uvicorn takes a float here)
         lifespan="on",
     )
     GracefulServer(config, app.state.service, settings.drain_seconds).run()

@@ -65,7 +65,7 @@ BUNDLE_VIT = "make bundle MODEL_DIR=runs/vit/refit BUNDLE_DIR=bundles/mine"
 MAKE_BUNDLE = "make bundle"
 MAKE_SERVE = "make serve"
 SERVE_MINE = "make serve BUNDLE_DIR=bundles/mine"
-SERVE_FLOAT32 = "make serve BUNDLE_DIR=bundles/default-float32"
+SERVE_FLOAT32 = "LLGD_PRECISION=float32 make serve"
 REFIT = "python -m model.refit"
 SHOW = ".venv/bin/python -m model.show --checkpoint models/default/model.pt --out predictions.png"
 
@@ -87,7 +87,7 @@ EXERCISED = {
     SHOW: "test_model_show_draws_the_default_model",
     MAKE_BUNDLE: "test_the_api_commands",  # the `bundle` fixture runs make bundle's recipe
     SERVE_MINE: "test_the_api_commands",  # the `service` fixture does exactly this
-    SERVE_FLOAT32: "test_the_real_photo_measurement",  # the `service` fixture, on make bundle's float32 bundle
+    SERVE_FLOAT32: "test_the_real_photo_measurement",  # the `service` fixture, float32 pinned
     EVALUATE_VIT: "test_make_model_trains",
     BUNDLE_VIT: "test_make_model_trains",
     REFIT: "test_make_model_trains",  # make model's second line
@@ -364,16 +364,16 @@ def service(bundle):
     """`make serve BUNDLE_DIR=...` as the README gives it, on a free port; the whole process
     group is stopped afterwards (make, and the service under it)."""
     # The README's serve lines: MAKE_SERVE, SERVE_MINE, and SERVE_FLOAT32 (what this serves).
-    target, variable = shlex.split(SERVE_FLOAT32)[1:]
-    assert shlex.split(MAKE_SERVE)[1] == shlex.split(SERVE_MINE)[1] == target
-    assert variable.startswith("BUNDLE_DIR=") and variable.endswith("-float32"), SERVE_FLOAT32
+    variable, make, target = shlex.split(SERVE_FLOAT32)
+    assert make == "make" and shlex.split(MAKE_SERVE)[1] == shlex.split(SERVE_MINE)[1] == target
+    assert variable == "LLGD_PRECISION=float32", SERVE_FLOAT32
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("LLGD_")} | {"LLGD_PORT": str(port)}
-    # The float32 bundle, which the README's answers are from: `make bundle` serves int8 only
-    # where int8 holds on the machine, and int8 answers differ (another angle on the ball).
+    # float32 pinned: the README's answers are the float32 graphs', and `auto` would serve
+    # int8 on a CPU with VNNI or AMX (int8 answers differ: another angle on the ball).
+    env["LLGD_PRECISION"] = "float32"
     # -o on the manifest: the bundle is fresh, and a model retrained meanwhile must not re-export it here.
-    float32 = bundle.with_name(bundle.name + "-float32")
-    argv = [*MAKE, "-o", f"{float32}/manifest.json", target, f"BUNDLE_DIR={float32}"]
+    argv = [*MAKE, "-o", f"{bundle}/manifest.json", target, f"BUNDLE_DIR={bundle}"]
     proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     url = f"http://127.0.0.1:{port}"
@@ -426,7 +426,7 @@ def test_the_api_commands(bundle, service, scene_dir):
     assert set(answer["timing_ms"]) == set(shown["timing_ms"])
     for key in ("found", "image", "prompt", "truncated", "steps", "sampler", "seed"):
         assert answer[key] == shown[key], key
-    assert answer["model"] == shown["model"]  # the float32 bundle's version (the `service` fixture)
+    assert answer["model"] == shown["model"]  # float32, pinned by the `service` fixture
     assert len(answer["grasps"]) == 3  # the README shows one of them
     # The README's numbers are the default model's real answer from its float32 bundle: same
     # seed, same grasps, up to how the float32 kernels round on this CPU.
@@ -438,7 +438,7 @@ def test_the_api_commands(bundle, service, scene_dir):
 
 @pytest.mark.slow
 def test_the_real_photo_measurement(service):
-    """On `make bundle`'s float32 bundle, served by SERVE_FLOAT32 (the `service` fixture)."""
+    """On `make bundle`'s bundle in float32, served by SERVE_FLOAT32 (the `service` fixture)."""
     answer = json.loads(run_shell(on_port(in_checkout(PHOTO), service), ROOT).stdout)
     prompt = re.search(r'prompt="([^"]+)"', PHOTO).group(1)
     row = next(r for r in table_rows(section("What the default model can and cannot do")) if r[1] == prompt)
