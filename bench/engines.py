@@ -107,9 +107,12 @@ def run(bundle_dir: Path, int8_dir: Path | None, checkpoint: Path, repeats: int 
                                              "ratio": median(tt) / median(to)})
     torch.set_num_threads(len(__import__("os").sched_getaffinity(0)))
     if int8_dir is not None and (int8_dir / "manifest.json").is_file() and json.loads((int8_dir / "manifest.json").read_text()).get("int8"):
-        from export.parity import evaluation_samples, success_by_steps
+        from export.parity import success_by_steps
+        from model.data.synthetic import SyntheticDataset
 
-        chosen = evaluation_samples(samples)
+        # present targets of the fixed test splits, half from each (the default model's)
+        chosen = [s for split, n in (("test_seen", samples // 2), ("test_unseen", samples - samples // 2))
+                  for s in [s for s in SyntheticDataset(split, n + n // 5 + 5) if s.present][:n]]
         for name, folder in (("float32", bundle_dir), ("int8", int8_dir)):  # one folder, both precisions
             bundle = Bundle(folder, threads=1, precision=name)
             parts, _ = parts_onnx(bundle, image, prompt, hypotheses)

@@ -6,15 +6,19 @@ The bundle holds only what follows from the checkpoint and the code, so two expo
 checkpoint on one machine are the same bytes: no time, no measurement. What the export
 measures goes to a report beside it, ``<out>.report.json`` (``--report``), which is no part
 of the bundle: the parity of ONNX Runtime against torch (random inputs, real samples, and
-the success decisions of 200 evaluation samples at 1 and 3 steps with the same noise;
+the success decisions of 200 validation samples at 1 and 3 steps with the same noise;
 the export fails if any check fails), file sizes and, with ``--quantize int8``, the int8
 check below.
+
+Every sample it checks on is the run's own, stored by ``model.train`` beside the
+``model.pt`` (``export-samples/``, model/export_samples.py), so the export needs the run
+folder and nothing else, whatever the data source; the bundle is named ``llgd-<source>``.
 
 ``--quantize int8`` adds the int8 text and encoder graphs to the same folder (beside the
 float32 ones; the small step graphs stay float32), with a few fixed encoder inputs and their
 float32 outputs for the service's start-up check. Which precision is served is chosen where
 the service runs, by rule (``core.precision``, LLGD_PRECISION). The export measures int8's
-success against float32 on fixed test samples at 1, 3 and 10 steps and records it with this
+success against float32 on the run's validation samples at 1, 3 and 10 steps and records it with this
 CPU's instruction set; it fails only where this CPU is one on which ``auto`` serves int8
 (VNNI or AMX) and int8 loses more than a point there.
 """
@@ -30,8 +34,10 @@ from pathlib import Path
 
 from core.manifest import load_manifest, sha256_of, write_manifest
 
+from model.export_samples import CHECK_SAMPLES
+
 from .bundle import build_manifest, export_graphs, fresh_folder, write_report, write_tokenizer
-from .parity import MAX_INT8_LOSS, TOLERANCE, add_int8, check_int8, check_parity
+from .parity import MAX_INT8_LOSS, STARTUP_CHECK_SAMPLES, TOLERANCE, add_int8, check_int8, check_parity
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,8 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, type=Path, help="the bundle folder to write (replaced)")
     parser.add_argument("--report", type=Path, help="where the export's measurements go (default: <out>.report.json, beside the bundle)")
     parser.add_argument("--evaluation", type=Path, help="evaluation JSON to record in the manifest")
-    parser.add_argument("--parity-samples", type=int, default=200, help="test samples of the float32 parity check")
-    parser.add_argument("--int8-samples", type=int, default=1800, help="test samples int8 is measured on against float32")
+    parser.add_argument("--parity-samples", type=int, default=200, help="validation samples of the float32 parity check")
+    parser.add_argument("--int8-samples", type=int, default=CHECK_SAMPLES,
+                        help=f"validation samples int8 is measured on against float32 (at most the run's {CHECK_SAMPLES})")
     parser.add_argument("--quantize", choices=["int8"], help="also write the int8 text and encoder graphs into the bundle (the service chooses, LLGD_PRECISION)")
     parser.add_argument("--version", default="0.3.0", help="the model's version in the manifest")
     args = parser.parse_args(argv)
@@ -54,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _export(args, parser, log) -> int:
+    from model import export_samples
+    from model.config import TrainConfig
+    from model.data.sources import describe
     from model.text import MAX_TOKENS, TextEncoder
     from model.train import load_weights
 
@@ -62,13 +72,19 @@ def _export(args, parser, log) -> int:
     if model.objective != "consistency":
         parser.error(f"{args.checkpoint} is a {model.objective} model; only consistency models are served")
     report_path = args.report or args.out.with_name(args.out.name + ".report.json")
+    data = TrainConfig.from_dict(record["train_config"]).data
+    try:  # before anything is written: a run folder without its samples is refused in one line
+        needed = max(args.parity_samples, args.int8_samples if args.quantize else 0, STARTUP_CHECK_SAMPLES)
+        check, calibration = export_samples.read(Path(args.checkpoint).parent, record["train_config"], needed)
+    except FileNotFoundError as exc:
+        parser.error(str(exc))
     text = TextEncoder()
     out = fresh_folder(args.out)
     log(f"exporting {args.checkpoint} to {out}")
     export_graphs(model, text, out)
     write_tokenizer(out, MAX_TOKENS)
     training = {k: record.get(k) for k in ("steps", "train_minutes", "hardware")} | {
-        "data": "synthetic-v1 (model/data/synthetic)", "checkpoint_sha256": sha256_of(Path(args.checkpoint)),
+        "data": describe(data), "checkpoint_sha256": sha256_of(Path(args.checkpoint)),
     }
     if "refit" in record:  # stage 2 (model.refit): the heads trained further on the frozen encoder
         training |= {"refit_steps": record["refit"]["steps"], "refit_minutes": record["refit"]["minutes"]}
@@ -76,17 +92,18 @@ def _export(args, parser, log) -> int:
     if args.evaluation:  # the headline numbers of model.evaluate's JSON
         full = json.loads(args.evaluation.read_text())
         evaluation = {k: full[k] for k in ("summary", "presence", "by_part", "by_kind") if k in full}
-    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version))
+    name = f"llgd-{data.source}"
+    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version, name=name))
 
     log(f"checking parity on random inputs and {args.parity_samples} evaluation samples")
     report: dict = {"bundle": str(out), "checkpoint": str(args.checkpoint)}
-    report["parity"] = parity = check_parity(model, text, out, args.parity_samples, log)
+    report["parity"] = parity = check_parity(model, text, out, check[:args.parity_samples], log)
     if parity["passed"] and args.quantize:
         log("quantizing the text and encoder graphs to int8 (into the same bundle)")
-        int8 = add_int8(out)
-        write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version, int8))
-        log(f"measuring int8 against float32 on {args.int8_samples} test samples")
-        report["int8"] = check_int8(out, args.int8_samples, log)
+        int8 = add_int8(out, check, calibration)
+        write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version, int8, name=name))
+        log(f"measuring int8 against float32 on {min(args.int8_samples, len(check))} validation samples")
+        report["int8"] = check_int8(out, check[:args.int8_samples], log)
     load_manifest(out)  # the written bundle verifies
     report["sizes"] = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
     report["export_seconds"] = round(time.perf_counter() - start, 1)

@@ -42,7 +42,6 @@ from model.networks import LLGD
 from model.text import MAX_TOKENS, TextEncoder, model_dir
 
 OPSET = 17
-NAME = "llgd-synthetic"
 
 
 class EncoderGraph(nn.Module):
@@ -122,13 +121,13 @@ def export_graphs(model: LLGD, text: TextEncoder, out: Path) -> None:
 
 
 def build_manifest(model: LLGD, time_points: dict[int, list[float]], out: Path, training: dict, evaluation: dict, version: str,
-                   int8: Int8 | None = None) -> Manifest:
+                   int8: Int8 | None = None, *, name: str) -> Manifest:
     """The manifest of the files in ``out``: facts of the model and the code, no measurement."""
     enc = pipeline.ENCODING
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     return Manifest(
         format_version=FORMAT_VERSION,
-        name=NAME,
+        name=name,
         version=version,
         preprocess=Preprocess(input_size=model.cfg.input_size, resize=pipeline.RESIZE_MODE, pad_value=pipeline.PAD_VALUE,
                               mean=pipeline.MEAN, std=pipeline.STD),

@@ -1,8 +1,9 @@
 """Parity of a bundle with the torch model it came from, and its int8 graphs: how they are
 made (``add_int8``) and what they cost in success against float32 (``check_int8``).
 
-Every sample the export reads comes from ``evaluation_samples`` (parity, the int8 check
-and the bundle's start-up check inputs) or ``calibration_feeds`` (int8 calibration)."""
+Every sample the export reads is one of the run's own (``model.export_samples``): its
+validation samples for parity, the int8 check and the start-up check's inputs, its training
+samples for int8 calibration (``calibration_feeds``)."""
 
 from __future__ import annotations
 
@@ -13,10 +14,11 @@ from typing import Callable
 import numpy as np
 import torch
 
+from model.export_samples import CALIBRATION_SAMPLES
+
 from core.grasp import is_success
 from core.manifest import Check, Int8, load_manifest
 from core.precision import INT8_CHECK_TOLERANCE, cpu_flags, instruction_set, int8_kernels, machine
-from model.data.synthetic import SyntheticDataset
 from model.networks import LLGD
 from model.predict import Predictor
 from model.text import TextEncoder, TextFeatures
@@ -30,15 +32,6 @@ def _max_diff(a, b) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
 
 
-def evaluation_samples(count: int) -> list:
-    """Present-target samples, half from each fixed test split."""
-    half = count // 2
-    out = []
-    for split, n in (("test_seen", half), ("test_unseen", count - half)):
-        out += [s for s in SyntheticDataset(split, n + n // 5 + 5) if s.present][:n]
-    return out
-
-
 def decisions(bundle: Bundle, samples, features: np.ndarray, steps: int, seed: int = 0) -> tuple[list[bool], np.ndarray]:
     """Success of one consistency sample per sample, from their ``Condition.consistency`` rows."""
     vectors = bundle.sample(features, "consistency", steps, np.random.default_rng(seed))
@@ -46,8 +39,8 @@ def decisions(bundle: Bundle, samples, features: np.ndarray, steps: int, seed: i
     return flags, vectors
 
 
-def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: Callable[[str], None]) -> dict:
-    """ONNX Runtime vs torch: random inputs, real samples, success decisions."""
+def check_parity(model: LLGD, text: TextEncoder, folder: Path, samples: list, log: Callable[[str], None]) -> dict:
+    """ONNX Runtime vs torch: random inputs, the run's own ``samples``, success decisions."""
     bundle = Bundle(folder)
     rng = np.random.default_rng(0)
     size, d = model.cfg.input_size, model.encoder.condition_size
@@ -88,7 +81,6 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, count: int, log: 
 
     # Real samples: the same model inputs (the service's preprocessing and tokens) and the
     # same noise on both sides; torch runs the networks, ONNX Runtime the bundle.
-    samples = evaluation_samples(count)
     images, prompts = [s.image for s in samples], [s.prompt for s in samples]
     enc = bundle.encode(images, prompts)
     ids, mask, _ = bundle.tokens(prompts)
@@ -131,16 +123,13 @@ def encoder_latency_ms(bundle: Bundle, samples, repeats: int = 30) -> float:
     return float(np.median(times))
 
 
-CALIBRATION_SAMPLES = 64  # training-split samples whose activations set the static int8 ranges
-
-
-def calibration_feeds(folder: Path, count: int = CALIBRATION_SAMPLES) -> list[dict]:
-    """encoder.onnx inputs of the first ``count`` training samples, through the bundle's own
-    preprocessing and text.onnx: what static quantization measures activation ranges on
-    (training data, never the test splits it is judged on)."""
+def calibration_feeds(folder: Path, samples: list) -> list[dict]:
+    """encoder.onnx inputs of the run's calibration ``samples`` (training data, never the
+    samples int8 is judged on), through the bundle's own preprocessing and text.onnx: what
+    static quantization measures activation ranges on."""
     bundle = Bundle(folder, threads=1)
     feeds = []
-    for s in SyntheticDataset("train", count):
+    for s in samples:
         ids, mask, _ = bundle.tokens([s.prompt])
         feeds.append({"image": bundle.model_images([s.image]), "text_features": bundle.text_features(ids, mask), "attention_mask": mask})
     return feeds
@@ -150,11 +139,11 @@ INT8_FILES = {"text": "text.int8.onnx", "encoder": "encoder.int8.onnx"}
 INT8_METHOD = {"text.int8.onnx": "dynamic int8, MatMul/Gemm weights",
                "encoder.int8.onnx": f"static QDQ int8, Conv (per-channel weights, uint8 activations calibrated on {CALIBRATION_SAMPLES} training samples)"}
 CHECK_FILE = "int8_check.npz"
-CHECK_SAMPLES = 8  # fixed inputs the service's start-up check runs int8 on
+STARTUP_CHECK_SAMPLES = 8  # fixed inputs the service's start-up check runs int8 on
 CHECK_OUTPUTS = ["condition", "presence", "consistency_condition", "score_condition"]
 
 
-def quantize_graphs(folder: Path) -> dict[str, str]:
+def quantize_graphs(folder: Path, calibration: list) -> dict[str, str]:
     """int8 versions of the bundle's text and encoder graphs, written beside them
     (``INT8_FILES``); returns graph name -> int8 file.
 
@@ -178,7 +167,7 @@ def quantize_graphs(folder: Path) -> dict[str, str]:
 
     class Feeds(CalibrationDataReader):
         def __init__(self) -> None:
-            self.feeds = iter(calibration_feeds(folder))
+            self.feeds = iter(calibration_feeds(folder, calibration))
 
         def get_next(self):
             return next(self.feeds, None)
@@ -188,13 +177,13 @@ def quantize_graphs(folder: Path) -> dict[str, str]:
     return dict(INT8_FILES)
 
 
-def write_check(folder: Path) -> Check:
-    """The start-up check's file: encoder inputs of ``CHECK_SAMPLES`` fixed samples and the
-    float32 graphs' outputs for them (computed here by ONNX Runtime)."""
+def write_check(folder: Path, samples: list) -> Check:
+    """The start-up check's file: encoder inputs of the first ``STARTUP_CHECK_SAMPLES`` of the run's
+    validation ``samples`` and the float32 graphs' outputs for them (computed here by ONNX Runtime)."""
     from .bundle import write_arrays
 
     bundle = Bundle(folder, threads=1)
-    samples = evaluation_samples(CHECK_SAMPLES)
+    samples = samples[:STARTUP_CHECK_SAMPLES]
     ids, mask, _ = bundle.tokens([s.prompt for s in samples])
     images = bundle.model_images([s.image for s in samples])
     c = bundle.run_encoder(images, ids, mask)
@@ -203,11 +192,12 @@ def write_check(folder: Path) -> Check:
     return Check(file=CHECK_FILE, outputs=CHECK_OUTPUTS, tolerance=INT8_CHECK_TOLERANCE)
 
 
-def add_int8(folder: Path) -> Int8:
-    """The int8 graphs and the start-up check's file, added to the float32 bundle in
-    ``folder``; returns the manifest's ``int8`` entry (the caller rewrites the manifest)."""
-    graphs = quantize_graphs(folder)
-    return Int8(graphs=graphs, method=INT8_METHOD, check=write_check(folder))
+def add_int8(folder: Path, check: list, calibration: list) -> Int8:
+    """The int8 graphs (calibrated on the run's ``calibration`` samples) and the start-up
+    check's file (from its ``check`` samples), added to the float32 bundle in ``folder``;
+    returns the manifest's ``int8`` entry (the caller rewrites the manifest)."""
+    graphs = quantize_graphs(folder, calibration)
+    return Int8(graphs=graphs, method=INT8_METHOD, check=write_check(folder, check))
 
 
 INT8_STEPS = (1, 3, 10)
@@ -232,19 +222,18 @@ def int8_verdict(mean_drop: float, kernels: bool) -> tuple[bool, str]:
                    + (" (it loses more than a point here)" if loses else ""))
 
 
-def check_int8(folder: Path, count: int, log: Callable[[str], None], flags: frozenset[str] | None = None,
+def check_int8(folder: Path, samples: list, log: Callable[[str], None], flags: frozenset[str] | None = None,
                arch: str | None = None) -> dict:
-    """int8 against float32 of the bundle in ``folder`` on ``count`` fixed test samples: success
+    """int8 against float32 of the bundle in ``folder`` on the run's validation ``samples``: success
     at 1, 3 and 10 steps (the same noise for both), the encoder's latency and the start-up
     check's deviation, recorded with this CPU's instruction set (``flags``/``arch``: this
     machine's unless given). ``fatal`` where this CPU is one on which ``auto`` serves int8
     (``core.precision.int8_kernels``) and success drops by more than ``MAX_INT8_LOSS`` on
-    average over the three step counts (one step count alone is noisier: on 1800 samples a
-    paired difference has a standard error of about half a point). Elsewhere int8 is not
+    average over the three step counts (one step count alone is noisier: on 1000 samples a
+    paired difference has a standard error of about 0.7 points). Elsewhere int8 is not
     served by ``auto``, so its loss there is recorded, not fatal."""
     flags = cpu_flags() if flags is None else flags
     arch = machine() if arch is None else arch
-    samples = evaluation_samples(count)
     report: dict = {"samples": len(samples), "cpu": {"instruction_set": instruction_set(flags, arch), "arch": arch,
                                                      "int8_kernels": int8_kernels(flags, arch)}}
     for precision in ("float32", "int8"):

@@ -14,9 +14,11 @@ trained before it existed) the export draws the same samples again (:func:`chose
 
 from __future__ import annotations
 
+import itertools
 import shutil
 from dataclasses import replace
 from pathlib import Path
+from typing import Iterable
 
 from .data.folder import LABELS_FILE, FolderDataset, write_folder
 from .pipeline import at_input_size
@@ -27,11 +29,12 @@ CALIBRATION_SAMPLES = 64  # training samples whose activations set the static in
 SPLIT = "test"  # every line of both folders
 
 
-def chosen(train, val_samples: list, input_size: int) -> tuple[list, list]:
-    """(check samples, calibration samples): up to CHECK_SAMPLES validation samples with the
-    target present and the first CALIBRATION_SAMPLES training samples, at the model's input
-    size."""
-    check = [replace(at_input_size(s, input_size), meta={}) for s in val_samples if s.present][:CHECK_SAMPLES]
+def chosen(train, val_samples: Iterable, input_size: int, count: int = CHECK_SAMPLES) -> tuple[list, list]:
+    """(check samples, calibration samples): the first ``count`` (at most CHECK_SAMPLES)
+    validation samples with the target present, and the first CALIBRATION_SAMPLES training
+    samples, at the model's input size. ``val_samples`` is read only as far as needed."""
+    present = (replace(at_input_size(s, input_size), meta={}) for s in val_samples if s.present)
+    check = list(itertools.islice(present, min(count, CHECK_SAMPLES)))
     calibration = [replace(at_input_size(train[i], input_size), meta={"present": train[i].present})
                    for i in range(min(CALIBRATION_SAMPLES, len(train)))]
     if not check:
@@ -51,16 +54,18 @@ def write(run: Path, train, val_samples: list, input_size: int, log=print) -> Pa
     return out
 
 
-def read(model_dir: Path, train_config: dict) -> tuple[list, list]:
-    """(check samples, calibration samples) of the ``model.pt`` in ``model_dir``, whose
-    record's ``train_config`` is given: the stored ones, or a synthetic run's drawn again."""
+def read(model_dir: Path, train_config: dict, count: int = CHECK_SAMPLES) -> tuple[list, list]:
+    """(the first ``count`` check samples, the calibration samples) of the ``model.pt`` in
+    ``model_dir``, whose record's ``train_config`` is given: the stored ones, or a synthetic
+    run's drawn again (only as many as asked for)."""
     from .config import TrainConfig
     from .data.sources import SYNTHETIC
     from .trainset import training_source
 
     folder = Path(model_dir) / FOLDER
     if (folder / "calibration" / LABELS_FILE).exists():  # written last
-        return list(FolderDataset(folder / "check", SPLIT)), list(FolderDataset(folder / "calibration", SPLIT))
+        check = FolderDataset(folder / "check", SPLIT)
+        return [check[i] for i in range(min(count, len(check)))], list(FolderDataset(folder / "calibration", SPLIT))
     cfg = TrainConfig.from_dict(train_config)
     if cfg.data.source != SYNTHETIC:
         raise FileNotFoundError(
@@ -68,4 +73,4 @@ def read(model_dir: Path, train_config: dict) -> tuple[list, list]:
             "checks a bundle on; export the run folder model.train wrote, with export-samples/ beside model.pt"
         )
     _, source, validation = training_source(cfg)
-    return chosen(source, validation(), cfg.model.input_size)
+    return chosen(source, validation(), cfg.model.input_size, count)

@@ -114,7 +114,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     y_all, uniform_all = torch.from_numpy(y_all), torch.from_numpy(uniform_all)
     grasps_all = torch.from_numpy(data.grasps[rows])
     masks_all = torch.from_numpy(np.arange(data.grasps.shape[1]) < data.counts[rows][:, None])
-    val_samples = validation()
+    val_samples = list(validation())
     export_samples.write(run, source, val_samples, cfg.model.input_size, log)
 
     model.requires_grad_(False)

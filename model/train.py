@@ -299,7 +299,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
 
     text = TextFeatures()
     name, source, validation = trainset.training_source(cfg)
-    val_samples = validation() if main_rank else []
+    val_samples = list(validation()) if main_rank else []
     if main_rank:
         (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
         log(f"data: {describe(cfg.data)}")

@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -144,9 +144,10 @@ def load(folder: Path) -> PackedSet:
     )
 
 
-def training_source(cfg) -> tuple[str, Any, Callable[[], list]]:
+def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     """The training samples of ``cfg.data``'s source: (the packed folder's name, the
-    dataset to pack, a function giving the validation samples).
+    dataset to pack, a function giving the validation samples, made one at a time as they
+    are iterated).
 
     The synthetic source draws ``train_samples`` scenes of ``train_seed`` and validates on
     ``val_samples`` of ``val_seed``; a source on disk trains on its training split less the
@@ -156,10 +157,10 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], list]]:
     if data.source == sources.SYNTHETIC:
         name = folder_name("train", cfg.train_seed, cfg.train_samples, size)
         return (name, SyntheticDataset("train", cfg.train_samples, seed=cfg.train_seed),
-                lambda: list(SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed)))
+                lambda: SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed))
     train, val = sources.train_and_validation(data)
     folders = {k: str(Path(v).resolve()) if v and k in ("root", "annotations_root", "splits_dir") else v
                for k, v in data.to_dict().items()}
     identity = json.dumps({"data": folders, "keys": train.keys}, sort_keys=True)
     return (source_folder_name(data.source, identity, len(train), size), train,
-            lambda: [at_input_size(s, size) for s in val])
+            lambda: (at_input_size(s, size) for s in val))

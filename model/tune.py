@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = TrainConfig.from_dict(record["train_config"])
     if args.val_samples:
         cfg.val_samples = args.val_samples  # the synthetic source's; a dataset's validation keys are fixed
-    val = training_source(cfg)[2]()  # the run's own source's validation samples
+    val = list(training_source(cfg)[2]())  # the run's own source's validation samples
     predictor = Predictor(model, TextFeatures())
     points = tune_time_points(predictor, val, (args.steps,))
     print(", ".join(f"{k} {v:.3f}" for k, v in validate(predictor, val, steps_list=(1, 3, 10)).items()))
