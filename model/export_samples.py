@@ -38,7 +38,9 @@ def chosen(train, val_samples: Iterable, input_size: int, count: int = CHECK_SAM
     calibration = [replace(at_input_size(train[i], input_size), meta={"present": train[i].present})
                    for i in range(min(CALIBRATION_SAMPLES, len(train)))]
     if not check:
-        raise ValueError("no validation sample has its target present: the export could not check the bundle")
+        raise ValueError("no validation sample has its target present, and the export checks a bundle on them: "
+                         "label more images with the target present, or name validation keys of your own "
+                         "(data.splits_dir and data.val_split)")
     return check, calibration
 
 

@@ -37,7 +37,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 def test_a_folder_dataset_trains_evaluates_exports_and_serves(tmp_path):
     photos = tmp_path / "photos"
-    copy_main(["--layout", "folder", "--out", str(photos), "--train", "30", "--val", "0", "--test", "8", "--workers", "1"])
+    copy_main(["--layout", "folder", "--out", str(photos), "--train", "60", "--val", "0", "--test", "8", "--workers", "1"])
     shutil.rmtree(photos / "splits")  # a user's folder: the lines' "split" fields and the hash rule decide
     data = ["--set", "data.source=folder", "--set", f"data.root={photos}"]
     run = tmp_path / "run"

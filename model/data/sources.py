@@ -51,13 +51,8 @@ class DataConfig:
             raise ValueError(f"data.source must be one of {', '.join(SOURCES)}, got {self.source!r}")
         if self.train not in ("official", "all"):
             raise ValueError(f"data.train must be 'official' or 'all', got {self.train!r}")
-        if self.source != SYNTHETIC:
-            if not self.root:
-                raise ValueError(f"data.source={self.source} needs data.root, the dataset's folder")
-            for key in ("root", "annotations_root", "splits_dir"):
-                path = getattr(self, key)
-                if path and not Path(path).is_dir():
-                    raise ValueError(f"data.{key}: {path} is not a folder")
+        if self.source != SYNTHETIC and not self.root:
+            raise ValueError(f"data.source={self.source} needs data.root, the dataset's folder")
         if self.train == "all" and self.source not in ("grasp-anything", "grasp-anything++"):
             raise ValueError("data.train=all applies to grasp-anything and grasp-anything++ only")
         return self
@@ -118,9 +113,19 @@ def evaluation_splits(data: DataConfig) -> tuple[str, ...]:
     return SOURCES[data.source].test_splits
 
 
+def located(data: DataConfig) -> DataConfig:
+    """``data``, checked, with its folders there (a record's config is not checked for them:
+    the export of a run needs no dataset)."""
+    for key in ("root", "annotations_root", "splits_dir"):
+        path = getattr(data.checked(), key)
+        if path and not Path(path).is_dir():
+            raise ValueError(f"data.{key}: {path} is not a folder")
+    return data
+
+
 def open_split(data: DataConfig, split: str):
     """The reader of one split of the configured source."""
-    return SOURCES[data.checked().source].open(data, split)
+    return SOURCES[located(data).source].open(data, split)
 
 
 class Subset:
@@ -151,7 +156,7 @@ def train_and_validation(data: DataConfig) -> tuple[Subset, Subset]:
     """The training samples and the validation samples of a real source: the validation keys
     are ``data.val_split``'s list, or else chosen from the training keys by
     :func:`validation_keys`; either way they are left out of training."""
-    source = SOURCES[data.checked().source]
+    source = SOURCES[located(data).source]
     reader = source.open(data, "all" if data.train == "all" else source.train_split)
     keys = reader.keys
     if data.val_split:

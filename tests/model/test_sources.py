@@ -55,12 +55,17 @@ def test_every_source_is_registered_with_its_test_splits():
 @pytest.mark.parametrize("overrides, message", [
     (["data.source=imagenet"], "data.source must be one of"),
     (["data.source=cornell"], "needs data.root"),
-    (["data.source=folder", "data.root=/nonexistent/photos"], "is not a folder"),
     (["data.source=folder", "data.root=.", "data.train=all"], "grasp-anything"),
 ])
 def test_bad_data_keys_say_what_is_wrong(overrides, message):
     with pytest.raises(ValueError, match=message):
         apply_overrides(TrainConfig(), overrides).checked()
+
+
+def test_a_folder_that_is_not_there_is_named_when_the_data_is_read():
+    data = apply_overrides(TrainConfig(), ["data.source=folder", "data.root=/nonexistent/photos"]).checked().data
+    with pytest.raises(ValueError, match="data.root: /nonexistent/photos is not a folder"):
+        train_and_validation(data)
 
 
 def test_validation_keys_are_fixed_by_the_keys_alone():
