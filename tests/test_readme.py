@@ -348,8 +348,9 @@ def make_recipe(command: str, *variables: str) -> str:
     (they win over the README's)."""
     words = shlex.split(command)
     assert words[0] == "make", command
-    recipe = subprocess.run([*MAKE, "-n", *words[1:], *variables], cwd=ROOT, capture_output=True, text=True,
-                            timeout=60, check=True).stdout.strip().splitlines()
+    out = subprocess.run([*MAKE, "-n", *words[1:], *variables], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60, check=True).stdout
+    recipe = [" ".join(line.split()) for line in out.replace("\\\n", " ").strip().splitlines()]  # continuations joined
     assert len(recipe) == 1, recipe
     return recipe[0]
 
@@ -499,7 +500,7 @@ def test_make_model_trains(tmp_path):
     local = lambda command: command.replace("runs/vit", str(run)).replace("bundles/mine", str(tmp_path / "mine"))
     evaluation = run / "refit" / "evaluation.json"
     assert make_recipe(local(EVALUATE_VIT)).count(f"{run}/refit/model.pt") == 1
-    run_shell(make_recipe(local(EVALUATE_VIT)) + " --samples 8", ROOT, timeout=600)
+    run_shell(make_recipe(local(EVALUATE_VIT)) + " --samples 32", ROOT, timeout=600)  # both splits hold absent targets by 32
     assert json.loads(evaluation.read_text())["summary"]
     run_shell(make_recipe(local(BUNDLE_VIT)) + " --parity-samples 4 --int8-samples 8", ROOT, timeout=600)
     manifest = json.loads((tmp_path / "mine" / "manifest.json").read_text())
