@@ -1,4 +1,5 @@
-"""The few hundred samples of a run's own source that the export checks its bundle on, kept
+"""The samples of a run's own source that the export checks its bundle on (up to 1,000, about
+6 MB, and 64 for int8 calibration), kept
 in the run's folder so that ``python -m export`` needs the run folder and nothing else (a
 Docker build exports without the dataset).
 
@@ -44,7 +45,7 @@ def chosen(train, val_samples: Iterable, input_size: int, count: int = CHECK_SAM
     return check, calibration
 
 
-def write(run: Path, train, val_samples: list, input_size: int, log=print) -> Path:
+def write(run: Path, train, val_samples: Iterable, input_size: int, log=print) -> Path:
     """Store :func:`chosen` of the run's source in ``run/export-samples``."""
     check, calibration = chosen(train, val_samples, input_size)
     out = Path(run) / FOLDER
