@@ -4,9 +4,9 @@ target's grasps in its pixels; resizing belongs to the model's input pipeline.""
 from .common import DEFAULT_PROMPT
 from .cornell import CornellDataset
 from .folder import FolderDataset, write_folder
-from .grasp_anything import DatasetLayoutError, GraspAnythingDataset
+from .grasp_anything import GraspAnythingDataset
 from .jacquard import JacquardDataset
-from .sample import Sample
+from .sample import DatasetLayoutError, Sample
 from .synthetic import SyntheticDataset
 
 __all__ = [

@@ -12,7 +12,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from model.data.grasp_anything import DatasetLayoutError
+from model.data.sample import DatasetLayoutError
 
 # The prompt of every sample of a source without language (Cornell, Jacquard), unless the
 # reader is given another one (``prompt=``). One fixed sentence: these datasets name no

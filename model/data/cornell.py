@@ -43,8 +43,7 @@ from model.data.common import (
     scan,
     tail_split,
 )
-from model.data.grasp_anything import DatasetLayoutError
-from model.data.sample import Reader, Sample
+from model.data.sample import DatasetLayoutError, Reader, Sample
 
 SOURCE = "cornell"
 _CPOS = re.compile(r"^(pcd\d+)cpos\.txt$")

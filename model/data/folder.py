@@ -59,8 +59,8 @@ from model.data.common import (
     read_split_order,
     scan,
 )
-from model.data.grasp_anything import DatasetLayoutError, v1_is_test_key
-from model.data.sample import Reader, Sample
+from model.data.grasp_anything import v1_is_test_key
+from model.data.sample import DatasetLayoutError, Reader, Sample
 
 SOURCE = "folder"
 LABELS_FILE = "labels.jsonl"

@@ -37,7 +37,8 @@ import numpy as np
 
 from core.grasp import Grasp
 from model.data.safe_pickle import load_pickle
-from model.data.sample import Reader, Sample
+from model.data.common import MAX_LISTED, found
+from model.data.sample import DatasetLayoutError, Reader, Sample
 
 V1 = "grasp-anything"
 V2 = "grasp-anything++"
@@ -66,11 +67,6 @@ _SPLITS: dict[str, dict[str, tuple[str, bool | None]]] = {
 }
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-_MAX_LISTED = 10  # entries / examples shown in error messages
-
-
-class DatasetLayoutError(Exception):
-    """The folder is not a Grasp-Anything dataset, or the split finds no usable sample."""
 
 
 # --------------------------------------------------------------------------- splits
@@ -236,19 +232,6 @@ def _first(names: Sequence[str], present: set[str]) -> str | None:
     return next((n for n in names if n in present), None)
 
 
-def _found(folder: Path) -> str:
-    """What ``folder`` holds (first entries, folders marked with /), for error messages."""
-    try:
-        with os.scandir(folder) as it:
-            names = sorted(e.name + ("/" if e.is_dir() else "") for e in it)
-    except OSError:
-        return f"{folder} does not exist or is not a folder"
-    if not names:
-        return f"{folder} is empty"
-    shown = ", ".join(names[:_MAX_LISTED]) + (", ..." if len(names) > _MAX_LISTED else "")
-    return f"found in {folder} ({len(names)} entries): {shown}"
-
-
 @dataclass(frozen=True)
 class _Item:
     key: str
@@ -341,14 +324,14 @@ class GraspAnythingDataset(Reader):
         if matches:
             return matches[0]
         where = str(self.root)
-        found = [_found(self.root)]
+        listings = [found(self.root)]
         if self.annotations_root != self.root:
             where += f" (annotations in {self.annotations_root})"
-            found.append(_found(self.annotations_root))
+            listings.append(found(self.annotations_root))
         raise DatasetLayoutError(
             f"no Grasp-Anything layout found at {where}. Layouts tried:\n"
             + "".join(tried)
-            + "\n".join(found)
+            + "\n".join(listings)
         )
 
     def _index(
@@ -402,7 +385,7 @@ class GraspAnythingDataset(Reader):
 
         selected = len(items) + n_lacking
         if selected == 0:
-            examples = ", ".join(label_names[:_MAX_LISTED]) or "none"
+            examples = ", ".join(label_names[:MAX_LISTED]) or "none"
             raise DatasetLayoutError(
                 f"split {self.split!r} of {layout.version} ({len(order) if order is not None else 'all'} keys) selects none of "
                 f"the {len(label_names)} label files in {label_dir} (e.g. {examples}); "

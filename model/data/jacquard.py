@@ -49,8 +49,7 @@ from model.data.common import (
     scan,
     tail_split,
 )
-from model.data.grasp_anything import DatasetLayoutError
-from model.data.sample import Reader, Sample
+from model.data.sample import DatasetLayoutError, Reader, Sample
 
 SOURCE = "jacquard"
 _GRASPS = re.compile(r"^(\d+_.+)_grasps\.txt$")

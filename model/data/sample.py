@@ -47,6 +47,10 @@ class Sample:
         return bool(self.meta.get("present", True))
 
 
+class DatasetLayoutError(Exception):
+    """A dataset's folder is not in its source's layout, or a split finds no usable sample."""
+
+
 class Reader:
     """What every dataset reader shares: ``_items``, one entry per sample with its split
     ``key``, read into a ``Sample`` by the subclass's ``_sample(item)``; the count, iteration,
