@@ -12,7 +12,7 @@ import pytest
 from core.grasp import Grasp, angle_difference
 from model.data import DEFAULT_PROMPT
 from model.data.cornell import CornellDataset, read_cpos
-from model.data.grasp_anything import DatasetLayoutError
+from model.data.sample import DatasetLayoutError
 from model.data.sample import Sample
 
 H, W = 24, 32  # tiny stand-ins for 480x640

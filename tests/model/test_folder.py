@@ -16,7 +16,8 @@ import pytest
 from core.grasp import Grasp
 from model.data import SyntheticDataset
 from model.data.folder import LABELS_FILE, FolderDataset, write_folder
-from model.data.grasp_anything import DatasetLayoutError, v1_is_test_key
+from model.data.grasp_anything import v1_is_test_key
+from model.data.sample import DatasetLayoutError
 from model.data.sample import Sample
 
 H, W = 24, 32

@@ -12,7 +12,7 @@ import pytest
 
 from core.grasp import Grasp
 from model.data import DEFAULT_PROMPT
-from model.data.grasp_anything import DatasetLayoutError
+from model.data.sample import DatasetLayoutError
 from model.data.jacquard import JacquardDataset, jacquard_lines_to_grasps
 from model.data.sample import Sample
 
