@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence, TypeVar
 
 import cv2
 import numpy as np
@@ -24,6 +24,7 @@ DEFAULT_PROMPT = "grasp the object"
 TRAIN_FRACTION = 0.9
 TAIL_SPLITS = ("train", "test")
 
+T = TypeVar("T")
 MAX_LISTED = 10  # entries / examples shown in error messages
 
 
@@ -50,6 +51,17 @@ def tail_split(keys: Sequence[str], split: str) -> list[int]:
         raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(TAIL_SPLITS)} (or pass splits_dir)")
     cut = math.floor(TRAIN_FRACTION * len(keys))
     return list(range(cut)) if split == "train" else list(range(cut, len(keys)))
+
+
+def select_split(entries: Sequence[T], key_of: Callable[[T], str], split: str,
+                 splits_dir: str | os.PathLike[str] | None, source: str) -> list[T]:
+    """The ``entries`` (sorted) of ``split``: those ``<splits_dir>/<split>.txt`` lists, in its
+    order, or else the 90/10 tail split of :func:`tail_split` (Cornell and Jacquard)."""
+    keys = [key_of(e) for e in entries]
+    if splits_dir is not None:
+        order = read_split_order(splits_dir, split, keys, source)
+        return sorted((e for e in entries if key_of(e) in order), key=lambda e: order[key_of(e)])
+    return [entries[i] for i in tail_split(keys, split)]
 
 
 def split_file(splits_dir: str | os.PathLike[str], split: str) -> Path:

@@ -39,9 +39,8 @@ from model.data.common import (
     examples,
     found,
     read_rgb,
-    read_split_order,
     scan,
-    tail_split,
+    select_split,
 )
 from model.data.sample import DatasetLayoutError, Reader, Sample
 
@@ -106,12 +105,7 @@ class CornellDataset(Reader):
         self.prompt = check_prompt(prompt)
         check_split(split, TAIL_SPLITS, splits_dir, SOURCE)
         entries = self._find()  # sorted (rel, key, image path, cpos path)
-        keys = [e[1] for e in entries]
-        if splits_dir is not None:
-            order = read_split_order(splits_dir, split, keys, SOURCE)
-            chosen = sorted((e for e in entries if e[1] in order), key=lambda e: order[e[1]])
-        else:
-            chosen = [entries[i] for i in tail_split(keys, split)]
+        chosen = select_split(entries, lambda e: e[1], split, splits_dir, SOURCE)
         self.left_out: dict[str, int] = {}
         self._items: list[_Item] = []
         empty = []

@@ -45,9 +45,8 @@ from model.data.common import (
     found,
     read_png_mask,
     read_rgb,
-    read_split_order,
     scan,
-    tail_split,
+    select_split,
 )
 from model.data.sample import DatasetLayoutError, Reader, Sample
 
@@ -108,12 +107,7 @@ class JacquardDataset(Reader):
         self.prompt = check_prompt(prompt)
         check_split(split, TAIL_SPLITS, splits_dir, SOURCE)
         items = self._find()
-        keys = [it.key for it in items]
-        if splits_dir is not None:
-            order = read_split_order(splits_dir, split, keys, SOURCE)
-            self._items = sorted((it for it in items if it.key in order), key=lambda it: order[it.key])
-        else:
-            self._items = [items[i] for i in tail_split(keys, split)]
+        self._items = select_split(items, lambda it: it.key, split, splits_dir, SOURCE)
         self.left_out: dict[str, int] = {}  # labels are read lazily: nothing is skipped up front
         if not self._items:
             raise DatasetLayoutError(
