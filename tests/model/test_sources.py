@@ -21,20 +21,21 @@ from model.data.synthetic.copy import main as copy_main
 TRAIN, VAL, TEST = 24, 6, 6
 
 
-@pytest.fixture(scope="module")
-def ga_copy(tmp_path_factory):
-    out = tmp_path_factory.mktemp("copies") / "ga"
-    copy_main(["--layout", "grasp-anything++", "--out", str(out), "--train", str(TRAIN), "--val", str(VAL),
+def _copy(tmp_path_factory, layout: str):
+    out = tmp_path_factory.mktemp("copies") / layout
+    copy_main(["--layout", layout, "--out", str(out), "--train", str(TRAIN), "--val", str(VAL),
                "--test", str(TEST), "--workers", "1"])
     return out
+
+
+@pytest.fixture(scope="module")
+def ga_copy(tmp_path_factory):
+    return _copy(tmp_path_factory, "grasp-anything++")
 
 
 @pytest.fixture(scope="module")
 def folder_copy(tmp_path_factory):
-    out = tmp_path_factory.mktemp("copies") / "folder"
-    copy_main(["--layout", "folder", "--out", str(out), "--train", str(TRAIN), "--val", str(VAL),
-               "--test", str(TEST), "--workers", "1"])
-    return out
+    return _copy(tmp_path_factory, "folder")
 
 
 def ga_config(root) -> DataConfig:
