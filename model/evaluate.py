@@ -98,14 +98,16 @@ def swapped(ds: SyntheticDataset, samples) -> tuple[list, list[str]]:
 def swapped_within(samples) -> tuple[list, list[str]]:
     """The same for a dataset: the prompt of another sample of the same image whose target
     is another object (by ``object_id`` where the source has one, else by prompt)."""
+    def image_of(s) -> str:
+        return str(s.meta.get("image_id", s.meta.get("key")))
+
     by_image: dict[str, list] = {}
     for s in samples:
-        by_image.setdefault(str(s.meta.get("image_id", s.meta.get("key"))), []).append(s)
+        by_image.setdefault(image_of(s), []).append(s)
     kept, prompts = [], []
     for s in samples:
         target = s.meta.get("object_id", s.prompt)
-        other = next((o for o in by_image[str(s.meta.get("image_id", s.meta.get("key")))]
-                      if o.meta.get("object_id", o.prompt) != target), None)
+        other = next((o for o in by_image[image_of(s)] if o.meta.get("object_id", o.prompt) != target), None)
         if other is not None:
             kept.append(s)
             prompts.append(other.prompt)

@@ -105,3 +105,16 @@ def test_compare_cli(weights, capsys):
     assert len(lines) == 3 and "H by seed" in lines[0] and "H +0.0000" in lines[2]
     with pytest.raises(ValueError, match="regression"):
         compare([str(weights["regression"]), "--seeds", "1", "--samples", "4"])
+
+
+def test_swapped_within_a_dataset_takes_another_object_s_prompt_of_the_same_image():
+    import numpy as np
+
+    from model.data.sample import Sample
+    from model.evaluate import swapped_within
+
+    image = np.zeros((4, 4, 3), np.uint8)
+    s = [Sample(image, p, [], meta={"image_id": i, "object_id": o})
+         for p, i, o in [("mug", "a", 0), ("mug handle", "a", 0), ("spoon", "a", 1), ("ball", "b", 0)]]
+    kept, prompts = swapped_within(s)
+    assert [k.prompt for k in kept] == ["mug", "mug handle", "spoon"] and prompts == ["spoon", "spoon", "mug"]
