@@ -33,8 +33,10 @@ class TrainConfig:
     train_seed: int = 0
     val_samples: int = 1000  # also the set the time points are tuned on
     val_seed: int = 7_000_001
-    cache_dir: str = "cache"
-    data_workers: int = 2
+    cache_dir: str = "cache"  # packs (model/trainset.py) go here
+    data_workers: int = 2  # processes that pack
+    shard_samples: int = 1000  # samples a shard of the pack
+    loader_workers: int = 1  # DataLoader processes a training process reads its batches with (0: itself)
     # draw samples with probability ∝ frequency(named part)^-part_balance, so that rare parts
     # (a bottle's cap is named in ~1% of prompts) are seen more often; 0 draws uniformly
     part_balance: float = 0.3

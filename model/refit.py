@@ -41,22 +41,22 @@ from .config import RefitConfig, TrainConfig, apply_overrides
 from .losses import head_losses, mean_is_grasp
 from .networks import LLGD
 from .predict import Predictor
+from .stream import batch_of, pad_grasps, to_batch
 from .text import TextFeatures
-from .train import (CHECKPOINT, WEIGHTS, draw_probabilities, ema_update, head_options, load_weights, lr_at, make_batch,
-                    save_weights, tune_time_points, validate)
+from .train import CHECKPOINT, WEIGHTS, ema_update, head_options, load_weights, lr_at, save_weights, tune_time_points, validate
 
 CONDITIONS = "conditions.npz"
 
 
 @torch.inference_mode()
-def frozen_conditions(model: LLGD, data: trainset.PackedSet, rows: np.ndarray, input_size: int, batch: int = 256, log=print):
+def frozen_conditions(model: LLGD, data: trainset.Shards, rows: np.ndarray, input_size: int, batch: int = 256, log=print):
     """(y (R, D) float32, mean_is_grasp (R,) bool) for the training rows ``rows``, from the
     encoder in eval mode (as it runs at inference: BatchNorm's running statistics)."""
     model.eval()
     ys, uniform = [], []
     start = time.perf_counter()
     for a in range(0, len(rows), batch):
-        b = make_batch(data, rows[a : a + batch])
+        b = to_batch(batch_of(data.read(rows[a : a + batch])), torch.device("cpu"))
         ys.append(model.encoder(b.image, b.text, b.text_mask)[0].float().numpy())
         uniform.append(mean_is_grasp(b.grasps, b.grasp_mask, input_size).numpy())
         done = a + len(b.grasps)
@@ -66,7 +66,7 @@ def frozen_conditions(model: LLGD, data: trainset.PackedSet, rows: np.ndarray, i
     return np.concatenate(ys), np.concatenate(uniform)
 
 
-def load_conditions(run: Path, digest: str, model: LLGD, data: trainset.PackedSet, rows: np.ndarray, input_size: int, log=print):
+def load_conditions(run: Path, digest: str, model: LLGD, data: trainset.Shards, rows: np.ndarray, input_size: int, log=print):
     """The frozen conditions, from ``run_dir/conditions.npz`` when it was made from this
     checkpoint, else computed (16 minutes for 143,926 samples on 2 cores) and kept."""
     path = run / CONDITIONS
@@ -104,16 +104,16 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     # the stage-1 run's packed set of its own source (packed again if this machine lacks it),
     # and its validation samples: the time points are tuned on the same source
     name, source, validation = trainset.training_source(cfg)
-    data = trainset.load(trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text, log))
-    rows = np.flatnonzero(data.present & (data.counts > 0))
+    data = trainset.Shards(trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text,
+                                          log, cfg.shard_samples))
+    rows = np.flatnonzero(data.column("present") & (data.column("counts") > 0))
     y_all, uniform_all = load_conditions(run, digest, model, data, rows, cfg.model.input_size, log)
     log(f"refit: {len(rows)} frozen conditions of {rcfg.checkpoint} ({record.get('steps', '?')} steps), "
         f"objective {model.objective}, grasp_draw {rcfg.grasp_draw}; the mean is a grasp for {uniform_all.mean():.1%}")
-    draw_p = draw_probabilities(data, cfg.part_balance)[rows]
+    draw_p = data.draw_weights(rows, cfg.part_balance)
     draw_p /= draw_p.sum()
     y_all, uniform_all = torch.from_numpy(y_all), torch.from_numpy(uniform_all)
-    grasps_all = torch.from_numpy(data.grasps[rows])
-    masks_all = torch.from_numpy(np.arange(data.grasps.shape[1]) < data.counts[rows][:, None])
+    grasps_all = data.grasps(rows)  # every grasp of each row, padded a batch at a time
     val_samples = list(validation())
     export_samples.write(run, source, val_samples, cfg.model.input_size, log)
 
@@ -151,8 +151,10 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     while step < rcfg.max_steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(rcfg, step, step / rcfg.max_steps)
-        idx = torch.from_numpy(rng.choice(len(rows), rcfg.batch_size, p=draw_p))
-        losses = head_losses(model, target, y_all[idx], grasps_all[idx], masks_all[idx], boundaries,
+        idx = rng.choice(len(rows), rcfg.batch_size, p=draw_p)
+        grasps, masks = map(torch.from_numpy, pad_grasps([grasps_all[i] for i in idx]))
+        idx = torch.from_numpy(idx)
+        losses = head_losses(model, target, y_all[idx], grasps, masks, boundaries,
                              uniform_rows=uniform_all[idx], **head_options(cfg, rcfg.grasp_draw))
         loss = sum(losses.values())
         if not torch.isfinite(loss):

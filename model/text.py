@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+ENCODER_NAME = "sentence-transformers/all-MiniLM-L6-v2"  # packs and bundles record it
 MAX_TOKENS = 40  # prompts are cut here (CLS and SEP included); the manifest records it
 PAD_MULTIPLE = 8  # batches are padded to a multiple of this: few distinct shapes, so the
 # CPU kernels (oneDNN, bfloat16) are built once per shape and reused
@@ -76,21 +77,28 @@ class TextFeatures:
         self.tokenizer = tokenizer or load_tokenizer()
         self.batch_size = batch_size
         self._cache: dict[str, np.ndarray] = {}
+        self.name = ENCODER_NAME
 
     def __len__(self) -> int:
         return len(self._cache)
 
-    def add(self, prompts: Sequence[str], progress=None) -> None:
-        todo = sorted({p for p in prompts if p not in self._cache}, key=len)  # similar lengths batch well
+    def add(self, prompts: Sequence[str]) -> None:
+        todo = sorted({p for p in prompts if p not in self._cache})
+        self._cache.update(zip(todo, self.encode(todo)))
+
+    def encode(self, prompts: Sequence[str]) -> list[np.ndarray]:
+        """Each prompt's (L_i, 384) float16 token features, in order, kept nowhere (a
+        packer encodes each shard's prompts and lets them go)."""
+        order = sorted(range(len(prompts)), key=lambda i: len(prompts[i]))  # similar lengths batch well
+        out: list = [None] * len(prompts)
         with torch.inference_mode():
-            for start in range(0, len(todo), self.batch_size):
-                chunk = todo[start : start + self.batch_size]
-                ids, mask = tokenize(self.tokenizer, chunk)
+            for start in range(0, len(order), self.batch_size):
+                chunk = order[start : start + self.batch_size]
+                ids, mask = tokenize(self.tokenizer, [prompts[i] for i in chunk])
                 feats = self.encoder(ids, mask).to(torch.float16).numpy()
-                for p, f, m in zip(chunk, feats, mask.numpy()):
-                    self._cache[p] = f[: int(m.sum())].copy()
-                if progress:
-                    progress(len(chunk))
+                for i, f, m in zip(chunk, feats, mask.numpy()):
+                    out[i] = f[: int(m.sum())].copy()
+        return out
 
     def batch(self, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """(features (B, L, 384) float32, mask (B, L) int64), L = the longest prompt padded

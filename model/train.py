@@ -37,12 +37,11 @@ from core.schedule import NoiseSchedule
 from . import export_samples, trainset
 from .config import TrainConfig, load_config
 from .data.sources import describe
-from .data.synthetic.prompts import named_part
 from .losses import Batch, objective_losses
 from .networks import LLGD, ModelConfig
-from .pipeline import normalise
 from .predict import Predictor
-from .text import TextFeatures, pad_features
+from .stream import ShardStream, loader, to_batch
+from .text import TextFeatures
 
 CHECKPOINT = "checkpoint.pt"
 WEIGHTS = "model.pt"
@@ -89,33 +88,6 @@ def total_loss(losses: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tenso
     jointly) + the grounding and presence heads."""
     main = sum(losses[k] for k in ("consistency", "detection", "score") if k in losses)
     return main + cfg.grounding_weight * losses["grounding"] + cfg.presence_weight * losses["presence"]
-
-
-def make_batch(data: trainset.PackedSet, idx: np.ndarray) -> Batch:
-    """A training batch with all of each target's grasps (the losses draw among them)."""
-    images = torch.from_numpy(normalise(np.asarray(data.images[np.sort(idx)])))
-    order = np.argsort(np.argsort(idx))  # memmap reads go in index order; restore the draw order
-    images = images[torch.from_numpy(order)].contiguous(memory_format=torch.channels_last)
-    idx = np.asarray(idx)
-    text, mask = pad_features([data.text[data.prompt_ids[i]] for i in idx])
-    counts = data.counts[idx]
-    grasps = data.grasps[idx]  # (B, MAX_GRASPS, G), zero past each sample's count
-    return Batch(
-        image=images, text=text, text_mask=mask,
-        present=torch.from_numpy(data.present[idx] & (counts > 0)),
-        grasps=torch.from_numpy(grasps), grasp_mask=torch.from_numpy(np.arange(grasps.shape[1]) < counts[:, None]),
-        anchor=torch.from_numpy(data.anchors[idx]),
-    )
-
-
-def draw_probabilities(data: trainset.PackedSet, balance: float) -> np.ndarray:
-    """Each sample's chance to be drawn: ∝ frequency(its named part)^-balance (whole-object
-    prompts count as one more "part"), so that rarely named parts are not starved."""
-    part_of_prompt = np.array([named_part(p) or "" for p in data.prompts])
-    _, group = np.unique(part_of_prompt[data.prompt_ids], return_inverse=True)
-    freq = np.bincount(group) / len(group)
-    p = freq[group] ** -balance
-    return p / p.sum()
 
 
 def lr_at(cfg: TrainConfig, step: int, progress: float) -> float:
@@ -295,7 +267,6 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     run = Path(cfg.run_dir)
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed + rank)
-    rng = np.random.default_rng([cfg.seed, rank])
 
     text = TextFeatures()
     name, source, validation = trainset.training_source(cfg)
@@ -303,16 +274,14 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     if main_rank:
         (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
         log(f"data: {describe(cfg.data)}")
-        trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text, log)
+        trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text, log, cfg.shard_samples)
         export_samples.write(run, source, val_samples, cfg.model.input_size, log)
     if distributed:
         dist.barrier()
     folder = Path(cfg.cache_dir) / name
-    data = trainset.load(folder)
-    log(f"training set: {len(data)} samples, {len(data.prompts)} distinct prompts, {folder}; "
-        f"validation: {len(val_samples)} samples")
-
-    draw_p = draw_probabilities(data, cfg.part_balance)
+    pack = trainset.Shards(folder)
+    log(f"training set: {len(pack)} samples in {len(pack.index['shards'])} shards at {folder}, read by "
+        f"{max(1, cfg.loader_workers)} loader(s) a process; validation: {len(val_samples)} samples")
     model = LLGD(cfg.model, schedule_of(cfg), cfg.objective)
     if cfg.init_from and not (resume and (run / CHECKPOINT).exists()):
         log(initialise_from(model, cfg.init_from))
@@ -339,7 +308,6 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         target.load_state_dict(ckpt["target"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, elapsed_before = ckpt["step"], ckpt["elapsed"]
-        rng = np.random.default_rng([cfg.seed, rank, step])
         log(f"resumed from {ckpt_path} at step {step} ({elapsed_before / 60:.1f} min)")
     elif resume:
         log(f"--resume: no {ckpt_path}, starting afresh")
@@ -385,13 +353,16 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         hardware = f"{torch.get_num_threads()} threads x {world} process(es), {device.type}, {precision}"
         save_weights(path, ema, cfg, time_points, {"steps": step, "train_minutes": minutes, "hardware": hardware})
 
+    # this rank's batches; a resumed run seeds its draws with its step, so it draws afresh
+    stream = ShardStream(folder, cfg.batch_size, cfg.part_balance, [cfg.seed, step], rank, world)
+    batches = iter(loader(stream, cfg.loader_workers, pin_memory=device.type == "cuda"))
     snapshots = sorted(m for m in cfg.snapshot_minutes if m * 60 >= elapsed_before)
     model.train()
     while not finished():
         progress = max((time.perf_counter() - start) / budget, step / cfg.max_steps if cfg.max_steps else 0.0)
         for group in optimizer.param_groups:
             group["lr"] = lr_at(cfg, step, progress)
-        batch = make_batch(data, rng.choice(len(data), cfg.batch_size, p=draw_p)).to(device)
+        batch = to_batch(next(batches), device)
         losses = net(batch, target)
         loss = total_loss(losses, cfg)
         if not torch.isfinite(loss):
@@ -436,6 +407,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
             last_eval = time.perf_counter()
             model.train()
 
+    del batches  # stops the loader's workers
     if bar is not None:
         bar.close()
     minutes = (time.perf_counter() - start) / 60

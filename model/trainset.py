@@ -1,71 +1,65 @@
-"""A packed training set: the samples of any source (``model.data.sources``) read or
-rendered once, passed through the input pipeline, and kept in one memory-mapped array, with
-the frozen text encoder's features of every distinct prompt. Training then reads batches
-from memory instead of re-decoding.
+"""The packed training set, in shards: the samples of any source (``model.data.sources``)
+read or rendered once by parallel processes, passed through the input pipeline, and written
+to disk in pieces of ``shard_samples`` samples, so that training streams them from disk
+(``model.stream``) and neither the packer nor a trainer holds a dataset in memory.
 
-Files under ``<cache>/<name>/``: ``images.npy`` (N, S, S, 3), ``labels.npz`` (grasp vectors,
-counts, anchors, presence, prompt ids), ``prompts.json`` and ``text.npz`` (float16 token
-features of each distinct prompt). A folder is complete once ``done`` exists, so an
-interrupted build starts again rather than being used half-written.
+``<cache>/<name>/shard-00000/`` ... each hold (n samples, m grasps, p distinct prompts):
+
+    images.npy      (n, S, S, 3) uint8   the model's input images (letterboxed, S = input size)
+    grasps.npy      (m, 6) float32       every grasp of every sample, as model vectors
+    offsets.npy     (n + 1,) int64       sample i's grasps are grasps[offsets[i]:offsets[i + 1]]
+    anchors.npy     (n, 2) float32       the grounding target (pipeline.anchor_of)
+    present.npy     (n,) bool            whether the prompt's target is in the image
+    prompt_ids.npy  (n,) int32           into prompts.json, the shard's distinct prompts
+    part_ids.npy    (n,) int32           into parts.json, the part each prompt names ("" = whole object)
+    text.npy        (Σ L, D) float16     the frozen text encoder's token features of each distinct
+    text_offsets.npy (p + 1,) int64      prompt, computed once a prompt and shard
+    meta.json       the pack's identity, the shard's sample range and each file's size
+
+``index.json`` lists the shards with their sample counts and named-part counts; it is
+written last, so a pack without it is unfinished. A shard is written to ``shard-K.tmp/``
+and renamed when complete: an interrupted pack redoes only its unfinished shards. A shard
+whose identity (format, source, input size, encoding, text encoder, shard size) is not the
+pack's, or whose files are not the size its meta.json says, is refused, never read.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import time
+import os
+import shutil
+import sys
+from collections import Counter
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
 from .data import sources
 from .data.synthetic import DATASET_VERSION, SyntheticDataset
+from .data.synthetic.prompts import named_part
 from .pipeline import ENCODING, anchor_of, at_input_size, grasps_to_model, model_image, transform_for
 
-MAX_GRASPS = 8
+FORMAT = "llgd-shards/1"
+SHARD_SAMPLES = 1000  # ~49 MB of 128-px images a shard: few enough files at 1M samples
+INDEX = "index.json"
+ARRAYS = ("images", "grasps", "offsets", "anchors", "present", "prompt_ids", "part_ids", "text", "text_offsets")
 
 _SOURCE = None  # the dataset being packed: set before the pool forks, read by its workers
 
 
-def _render(args: tuple[int, int, int]) -> tuple[int, np.ndarray, list, list, list, list]:
-    input_size, start, stop = args
-    images = np.empty((stop - start, input_size, input_size, 3), np.uint8)
-    vectors, prompts, present, anchors = [], [], [], []
-    for k, i in enumerate(range(start, stop)):
-        s = _SOURCE[i]
-        tf = transform_for(s.image, input_size)
-        images[k] = model_image(s.image, input_size)
-        v = grasps_to_model(s.grasps, tf)[:MAX_GRASPS]
-        vectors.append(v)
-        anchors.append(anchor_of(v))
-        prompts.append(s.prompt)
-        present.append(s.present)
-    return start, images, vectors, prompts, present, anchors
-
-
-@dataclass
-class PackedSet:
-    images: np.ndarray  # (N, S, S, 3) uint8, memory-mapped
-    grasps: np.ndarray  # (N, MAX_GRASPS, 6) float32 model vectors
-    counts: np.ndarray  # (N,) grasps per sample
-    anchors: np.ndarray  # (N, 2)
-    present: np.ndarray  # (N,) bool
-    prompt_ids: np.ndarray  # (N,) index into prompts
-    prompts: list[str]
-    text: list[np.ndarray]  # per distinct prompt: (L, 384) float16
-
-    def __len__(self) -> int:
-        return len(self.images)
+class ShardError(Exception):
+    """A pack that must not be read: stale (another identity) or half-written."""
 
 
 def folder_name(split: str, seed: int, size: int, input_size: int) -> str:
     """Names everything a synthetic set's packed contents depend on, so that a stale cache
     is never read."""
     encoding = ENCODING.name.replace("/", "-")
-    return f"{DATASET_VERSION}-{split}-seed{seed}-n{size}-{input_size}px-{encoding}"
+    return f"{DATASET_VERSION}-{split}-seed{seed}-n{size}-{input_size}px-{encoding}-shards"
 
 
 def source_folder_name(source: str, identity: str, size: int, input_size: int) -> str:
@@ -73,79 +67,270 @@ def source_folder_name(source: str, identity: str, size: int, input_size: int) -
     in order (``model.data.sources``), hashed."""
     encoding = ENCODING.name.replace("/", "-")
     digest = hashlib.sha256(identity.encode()).hexdigest()[:16]
-    return f"{source}-{digest}-n{size}-{input_size}px-{encoding}"
+    return f"{source}-{digest}-n{size}-{input_size}px-{encoding}-shards"
 
 
-def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, text_features=None, log=print) -> Path:
+def identity_of(name: str, input_size: int, text_encoder: str, shard_samples: int) -> dict[str, Any]:
+    """What a shard's contents depend on besides its samples (which ``name`` names)."""
+    return {"format": FORMAT, "name": name, "input_size": input_size, "encoding": ENCODING.name,
+            "text_encoder": text_encoder, "shard_samples": shard_samples}
+
+
+def _shard_name(k: int) -> str:
+    return f"shard-{k:05d}"
+
+
+def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], dict[str, int], int]:
+    """Render samples [start, stop) of the source into ``tmp``: everything but the text
+    features, which the parent computes. Returns (k, the shard's distinct prompts, its
+    named-part counts, its grasp count)."""
+    k, start, stop, input_size, tmp = job
+    out = Path(tmp)
+    images = np.lib.format.open_memmap(out / "images.npy", "w+", np.uint8, (stop - start, input_size, input_size, 3))
+    vectors, prompts, present, anchors = [], [], [], []
+    for j, i in enumerate(range(start, stop)):
+        s = _SOURCE[i]
+        images[j] = model_image(s.image, input_size)
+        v = grasps_to_model(s.grasps, transform_for(s.image, input_size)).astype(np.float32).reshape(-1, 6)
+        vectors.append(v)
+        anchors.append(anchor_of(v))
+        prompts.append(s.prompt)
+        present.append(s.present)
+    images.flush()
+    del images
+    distinct = sorted(set(prompts))
+    prompt_index = {p: i for i, p in enumerate(distinct)}
+    part_of_sample = [named_part(p) or "" for p in prompts]
+    parts = sorted(set(part_of_sample))
+    np.save(out / "grasps.npy", np.concatenate(vectors) if vectors else np.zeros((0, 6), np.float32))
+    np.save(out / "offsets.npy", np.concatenate([[0], np.cumsum([len(v) for v in vectors])]).astype(np.int64))
+    np.save(out / "anchors.npy", np.asarray(anchors, np.float32).reshape(-1, 2))
+    np.save(out / "present.npy", np.asarray(present, bool))
+    np.save(out / "prompt_ids.npy", np.array([prompt_index[p] for p in prompts], np.int32))
+    np.save(out / "part_ids.npy", np.array([parts.index(p) for p in part_of_sample], np.int32))
+    (out / "prompts.json").write_text(json.dumps(distinct))
+    (out / "parts.json").write_text(json.dumps(parts))
+    return k, distinct, dict(Counter(part_of_sample)), sum(len(v) for v in vectors)
+
+
+def _finish_shard(tmp: Path, final: Path, distinct: list[str], text_features, meta: dict[str, Any]) -> None:
+    """Add the text features of the shard's prompts, then its meta.json, then rename it
+    into place: the rename is what makes it complete."""
+    feats = text_features.encode(distinct)
+    np.save(tmp / "text.npy", np.concatenate(feats).astype(np.float16))
+    np.save(tmp / "text_offsets.npy", np.concatenate([[0], np.cumsum([len(f) for f in feats])]).astype(np.int64))
+    meta = meta | {"files": {a: (tmp / f"{a}.npy").stat().st_size for a in ARRAYS}}
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, final)
+
+
+def _checked_meta(shard: Path, identity: dict[str, Any]) -> dict[str, Any]:
+    """A finished shard's meta.json, after checking that it belongs to this pack and that
+    its files are whole; else a ShardError that says what to do."""
+    try:
+        meta = json.loads((shard / "meta.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ShardError(f"{shard} has no readable meta.json ({exc}): it is half-written; remove it and pack again") from None
+    if meta.get("identity") != identity:
+        raise ShardError(f"{shard} is stale: it was packed as {json.dumps(meta.get('identity'))}, this pack is "
+                         f"{json.dumps(identity)}; remove {shard.parent} and pack again")
+    for name, size in meta["files"].items():
+        path = shard / f"{name}.npy"
+        if not path.exists() or path.stat().st_size != size:
+            got = path.stat().st_size if path.exists() else "missing"
+            raise ShardError(f"{path} is {got} bytes, its meta.json says {size}: the shard is half-written or "
+                             f"damaged; remove {shard} and pack again")
+    return meta
+
+
+def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, text_features=None, log=print,
+          shard_samples: int = SHARD_SAMPLES) -> Path:
     """Read, pack and embed every sample of ``dataset`` (an indexable of ``Sample``s) into
-    ``out_dir/name`` (skipped when that folder is complete)."""
+    shards under ``out_dir/name``. A complete pack is left as it is; an unfinished one goes
+    on from its finished shards (each checked); a stale one is refused (ShardError)."""
     global _SOURCE
     folder = Path(out_dir) / name
-    if (folder / "done").exists():
+    identity = identity_of(name, input_size, text_features.name, shard_samples)
+    if (folder / INDEX).exists():
+        index = json.loads((folder / INDEX).read_text())
+        if index.get("identity") != identity:
+            raise ShardError(f"{folder} is stale: it was packed as {json.dumps(index.get('identity'))}, this pack is "
+                             f"{json.dumps(identity)}; remove it and pack again")
         return folder
     folder.mkdir(parents=True, exist_ok=True)
     size = len(dataset)
-    images = np.lib.format.open_memmap(folder / "images.npy", "w+", np.uint8, (size, input_size, input_size, 3))
-    grasps = np.zeros((size, MAX_GRASPS, 6), np.float32)
-    counts = np.zeros(size, np.int64)
-    anchors = np.zeros((size, 2), np.float32)
-    present = np.zeros(size, bool)
-    prompts: list[str] = [""] * size
+    ranges = [(a, min(a + shard_samples, size)) for a in range(0, size, shard_samples)]
+    shards: list[dict[str, Any]] = [{}] * len(ranges)
+    jobs = []
+    for k, (start, stop) in enumerate(ranges):
+        final, tmp = folder / _shard_name(k), folder / (_shard_name(k) + ".tmp")
+        if tmp.exists():  # an interrupted shard: never read, redone
+            shutil.rmtree(tmp)
+        if final.exists():
+            meta = _checked_meta(final, identity)
+            if (meta["start"], meta["stop"]) != (start, stop):
+                raise ShardError(f"{final} holds samples {meta['start']}..{meta['stop']}, this pack puts {start}..{stop} "
+                                 f"there; remove {folder} and pack again")
+            shards[k] = meta
+        else:
+            tmp.mkdir()
+            jobs.append((k, start, stop, input_size, str(tmp)))
+    if len(jobs) < len(ranges):
+        log(f"packing {folder}: {len(ranges) - len(jobs)} of {len(ranges)} shards are already packed")
+    if jobs:
+        from tqdm import tqdm
 
-    chunk = 500
-    jobs = [(input_size, a, min(a + chunk, size)) for a in range(0, size, chunk)]
-    start_time, done = time.perf_counter(), 0
-    _SOURCE = dataset
-    with get_context("fork").Pool(workers) as pool:
-        for start, imgs, vecs, prs, pres, ancs in pool.imap_unordered(_render, jobs):
-            stop = start + len(imgs)
-            images[start:stop] = imgs
-            for k, v in enumerate(vecs):
-                counts[start + k] = len(v)
-                grasps[start + k, : len(v)] = v
-            anchors[start:stop] = ancs
-            present[start:stop] = pres
-            prompts[start:stop] = prs
-            done += len(imgs)
-            rate = done / (time.perf_counter() - start_time)
-            log(f"packed {done}/{size} samples ({rate:.0f}/s, {(size - done) / rate:.0f} s left)")
-    _SOURCE = None
-    images.flush()
-
-    distinct = sorted(set(prompts))
-    index = {p: i for i, p in enumerate(distinct)}
-    log(f"embedding {len(distinct)} distinct prompts with the frozen text encoder")
-    text_features.add(distinct)
-    feats = [text_features._cache[p] for p in distinct]
-    lengths = np.array([len(f) for f in feats])
-    np.savez(folder / "text.npz", features=np.concatenate(feats), lengths=lengths)
-    (folder / "prompts.json").write_text(json.dumps(distinct))
-    np.savez(
-        folder / "labels.npz", grasps=grasps, counts=counts, anchors=anchors, present=present,
-        prompt_ids=np.array([index[p] for p in prompts]),
-    )
-    (folder / "done").write_text(f"{size} samples\n")
+        bar = tqdm(total=size, initial=size - sum(stop - start for _, start, stop, _, _ in jobs), unit="sample",
+                   desc="packing", file=sys.stderr, mininterval=1 if sys.stderr.isatty() else 30)
+        _SOURCE = dataset
+        try:
+            with get_context("fork").Pool(workers) as pool:
+                for k, distinct, parts, grasps in pool.imap_unordered(_pack_shard, jobs):
+                    start, stop = ranges[k]
+                    meta = {"identity": identity, "shard": k, "start": start, "stop": stop, "samples": stop - start,
+                            "grasps": grasps, "parts": parts}
+                    _finish_shard(folder / (_shard_name(k) + ".tmp"), folder / _shard_name(k), distinct, text_features, meta)
+                    shards[k] = meta
+                    bar.update(stop - start)
+        finally:
+            _SOURCE = None
+            bar.close()
+    index = {"identity": identity, "samples": size, "grasps": sum(s["grasps"] for s in shards),
+             "shards": [{"name": _shard_name(k), "samples": s["samples"], "grasps": s["grasps"], "parts": s["parts"]}
+                        for k, s in enumerate(shards)]}
+    (folder / (INDEX + ".tmp")).write_text(json.dumps(index, indent=1))
+    os.replace(folder / (INDEX + ".tmp"), folder / INDEX)
+    log(f"packed {size} samples, {index['grasps']} grasps, in {len(shards)} shards at {folder}")
     return folder
 
 
-def load(folder: Path) -> PackedSet:
-    folder = Path(folder)
-    if not (folder / "done").exists():
-        raise FileNotFoundError(f"{folder} is not a complete packed training set (no 'done' file)")
-    labels = np.load(folder / "labels.npz")
-    text = np.load(folder / "text.npz")
-    splits = np.cumsum(text["lengths"])[:-1]
-    return PackedSet(
-        images=np.load(folder / "images.npy", mmap_mode="r"),
-        grasps=labels["grasps"], counts=labels["counts"], anchors=labels["anchors"],
-        present=labels["present"], prompt_ids=labels["prompt_ids"],
-        prompts=json.loads((folder / "prompts.json").read_text()),
-        text=np.split(text["features"], splits),
-    )
+class Shard:
+    """One shard's arrays, memory-mapped (the page cache holds what is read, not the process)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        for name in ARRAYS:
+            setattr(self, name, np.load(path / f"{name}.npy", mmap_mode="r"))
+        self.parts: list[str] = json.loads((path / "parts.json").read_text())
+
+    def prompts(self) -> list[str]:
+        return json.loads((self.path / "prompts.json").read_text())
+
+    def text_of(self, prompt_id: int) -> np.ndarray:
+        return self.text[self.text_offsets[prompt_id] : self.text_offsets[prompt_id + 1]]
+
+    def grasps_of(self, i: int) -> np.ndarray:
+        return self.grasps[self.offsets[i] : self.offsets[i + 1]]
+
+
+@dataclass
+class Samples:
+    """Samples read from the shards, in the order asked for."""
+
+    images: np.ndarray  # (B, S, S, 3) uint8
+    grasps: list[np.ndarray]  # (K_i, 6) float32 model vectors, all of each sample's
+    anchors: np.ndarray  # (B, 2)
+    present: np.ndarray  # (B,) bool
+    text: list[np.ndarray]  # (L_i, D) float16 token features
+    prompts: list[str] | None = None  # with ``prompts=True`` only
+
+
+class Shards:
+    """A complete pack: its index, and samples read by global index (0 .. len - 1, in the
+    source's order). Shards are opened when first read."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        if not (self.folder / INDEX).exists():
+            raise ShardError(f"{self.folder} is not a complete pack (no {INDEX}): pack it with model.train, which "
+                             "goes on from its finished shards")
+        self.index = json.loads((self.folder / INDEX).read_text())
+        self.identity = self.index["identity"]
+        counts = [s["samples"] for s in self.index["shards"]]
+        self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._open: dict[int, Shard] = {}
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def shard(self, k: int) -> Shard:
+        if k not in self._open:
+            path = self.folder / self.index["shards"][k]["name"]
+            _checked_meta(path, self.identity)
+            self._open[k] = Shard(path)
+        return self._open[k]
+
+    def locate(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(shard, row in shard) of global indices."""
+        k = np.searchsorted(self.starts, idx, side="right") - 1
+        return k, idx - self.starts[k]
+
+    def part_frequencies(self) -> dict[str, float]:
+        """Each named part's share of all samples ("" = whole-object prompts), from the index."""
+        total = Counter()
+        for s in self.index["shards"]:
+            total.update(s["parts"])
+        return {p: n / len(self) for p, n in total.items()}
+
+    def read(self, idx: Sequence[int], prompts: bool = False) -> Samples:
+        idx = np.asarray(idx, np.int64)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"sample indices must lie in 0..{len(self) - 1}")
+        side = self.index["identity"]["input_size"]
+        images = np.empty((len(idx), side, side, 3), np.uint8)
+        grasps: list = [None] * len(idx)
+        text: list = [None] * len(idx)
+        names: list = [None] * len(idx)
+        anchors = np.empty((len(idx), 2), np.float32)
+        present = np.empty(len(idx), bool)
+        shard_of, row_of = self.locate(idx)
+        for k in np.unique(shard_of):
+            sh = self.shard(int(k))
+            where = np.flatnonzero(shard_of == k)
+            rows = row_of[where]
+            order = np.argsort(rows, kind="stable")  # memmap reads go in file order
+            images[where[order]] = sh.images[rows[order]]
+            anchors[where], present[where] = sh.anchors[rows], sh.present[rows]
+            shard_prompts = sh.prompts() if prompts else None
+            for w, r in zip(where, rows):
+                grasps[w] = np.array(sh.grasps_of(r))
+                pid = int(sh.prompt_ids[r])
+                text[w] = np.asarray(sh.text_of(pid))
+                if prompts:
+                    names[w] = shard_prompts[pid]
+        return Samples(images, grasps, anchors, present, text, names if prompts else None)
+
+    def grasps(self, idx: Sequence[int]) -> list[np.ndarray]:
+        """Every grasp of each sample ``idx`` (K_i, 6), in memory: what a refit trains on."""
+        shard_of, row_of = self.locate(np.asarray(idx, np.int64))
+        return [np.array(self.shard(int(k)).grasps_of(int(r))) for k, r in zip(shard_of, row_of)]
+
+    def column(self, name: str) -> np.ndarray:
+        """One per-sample array over the whole pack (``present``, ``part_ids``, grasp
+        ``counts``): small columns, for a refit's row selection and the tests."""
+        parts = []
+        for k in range(len(self.index["shards"])):
+            sh = self.shard(k)
+            parts.append(np.diff(sh.offsets) if name == "counts" else np.asarray(getattr(sh, name)))
+        return np.concatenate(parts)
+
+    def draw_weights(self, idx: np.ndarray, balance: float) -> np.ndarray:
+        """Unnormalised draw weights of the samples ``idx``: frequency(named part)^-balance
+        over the whole pack (whole-object prompts count as one more "part"), so that
+        rarely named parts are not starved whichever part of the pack a reader holds."""
+        freq = self.part_frequencies()
+        shard_of, row_of = self.locate(np.asarray(idx, np.int64))
+        out = np.empty(len(idx))
+        for k in np.unique(shard_of):
+            sh = self.shard(int(k))
+            where = np.flatnonzero(shard_of == k)
+            weight_of_part = np.array([freq[p] ** -balance for p in sh.parts])
+            out[where] = weight_of_part[sh.part_ids[row_of[where]]]
+        return out
 
 
 def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
-    """The training samples of ``cfg.data``'s source: (the packed folder's name, the
+    """The training samples of ``cfg.data``'s source: (the pack's folder name, the
     dataset to pack, a function giving the validation samples, made one at a time as they
     are iterated).
 

@@ -172,7 +172,7 @@ def _ignored(path: str) -> bool:
 
 
 def test_dockerignore_keeps_environments_runs_caches_and_bundles_out():
-    for path in (".venv/bin/python", "runs/default/model.pt", "cache/train/images.npy", "bundles/default/encoder.onnx",
+    for path in (".venv/bin/python", "runs/default/model.pt", "cache/synthetic-v1-train-shards/shard-00000/images.npy", "bundles/default/encoder.onnx",
                  ".git/HEAD", "core/__pycache__/grasp.cpython-311.pyc", "tests/service/conftest.py"):
         assert _ignored(path), f"{path} would be sent to the Docker daemon"
 

@@ -104,17 +104,18 @@ def test_the_copy_packs_to_the_synthetic_source_s_grasps(ga_copy, tmp_path):
     from model.text import TextFeatures
 
     text = TextFeatures()
-    packed = trainset.load(trainset.build(tmp_path, name, source, 64, 1, text, log=lambda m: None))
+    packed = trainset.Shards(trainset.build(tmp_path, name, source, 64, 1, text, log=lambda m: None))
     cfg.data = DataConfig()
     name, source, _ = trainset.training_source(cfg)
-    reference = trainset.load(trainset.build(tmp_path, name, source, 64, 1, text, log=lambda m: None))
-    rows = np.flatnonzero(reference.present)  # the copy holds the present targets only
-    assert len(packed) == len(rows) and packed.present.all()
-    np.testing.assert_array_equal(packed.counts, reference.counts[rows])
-    np.testing.assert_allclose(packed.grasps, reference.grasps[rows], atol=2e-4)  # float32 labels at 416 px
-    assert [packed.prompts[i] for i in packed.prompt_ids] == [reference.prompts[reference.prompt_ids[r]] for r in rows]
+    reference = trainset.Shards(trainset.build(tmp_path, name, source, 64, 1, text, log=lambda m: None))
+    rows = np.flatnonzero(reference.column("present"))  # the copy holds the present targets only
+    assert len(packed) == len(rows) and packed.column("present").all()
+    got, want = packed.read(np.arange(len(packed)), prompts=True), reference.read(rows, prompts=True)
+    assert [len(g) for g in got.grasps] == [len(g) for g in want.grasps]
+    np.testing.assert_allclose(np.concatenate(got.grasps), np.concatenate(want.grasps), atol=2e-4)  # float32 labels at 416 px
+    assert got.prompts == want.prompts
     # the images differ by the scaling and the JPEG only
-    diff = np.abs(packed.images.astype(int) - reference.images[rows].astype(int)).mean()
+    diff = np.abs(got.images.astype(int) - want.images.astype(int)).mean()
     assert diff < 4, diff
 
 

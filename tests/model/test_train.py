@@ -19,11 +19,9 @@ from model.config import TrainConfig, apply_overrides
 from model.data.synthetic import SyntheticDataset
 from model.predict import Predictor
 from model.text import TextFeatures
-from model import trainset
-from model.data.synthetic.prompts import named_part
 from bench.common import cpu_flags
 from model.networks import LLGD
-from model.train import (WEIGHTS, Objective, cpu_has_native_bf16, draw_probabilities, ema_update, load_weights, schedule_of,
+from model.train import (WEIGHTS, Objective, cpu_has_native_bf16, ema_update, load_weights, schedule_of,
                          train, tune_time_points)
 
 TINY = [
@@ -90,18 +88,6 @@ def test_snapshot_keeps_tuned_weights_of_that_moment(trained):
     assert record["steps"] == 1 and sorted(points) == [1, 2, 3]
     final, _, _ = load_weights(trained / WEIGHTS)
     assert any(not torch.equal(a, b) for a, b in zip(early.state_dict().values(), final.state_dict().values()))
-
-
-def test_rare_parts_are_drawn_more_often(trained):
-    data = trainset.load(next((trained.parent / "cache").iterdir()))
-    parts = np.array([named_part(data.prompts[i]) or "" for i in data.prompt_ids])
-    uniform, balanced = draw_probabilities(data, 0.0), draw_probabilities(data, 0.5)
-    assert np.allclose(uniform, 1 / len(data)) and np.isclose(balanced.sum(), 1)
-    share = {name: balanced[parts == name].sum() for name in set(parts)}
-    freq = {name: np.mean(parts == name) for name in set(parts)}
-    rare, common = min(freq, key=freq.get), max(freq, key=freq.get)
-    assert share[rare] > freq[rare] and share[common] < freq[common]
-    assert np.isclose(share[rare] / share[common], (freq[rare] / freq[common]) ** 0.5)
 
 
 def test_bf16_autocast_only_where_the_cpu_computes_bfloat16_natively(tmp_path):

@@ -1,0 +1,184 @@
+"""The pack's shards (model/trainset.py) and the stream that reads them (model/stream.py),
+on small synthetic and folder datasets with the real text encoder: a pack interrupted and
+resumed is the one packed at once, stale and half-written shards are refused, every grasp
+of a sample is kept, and the readers of 2 gloo processes × 2 loader workers each draw from
+their own part, together from all of it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.grasp import Grasp
+from model import trainset
+from model.data.folder import FolderDataset, write_folder
+from model.data.sample import Sample
+from model.data.synthetic import SyntheticDataset
+from model.stream import ShardStream, batch_of, loader, part_indices
+from model.text import TextFeatures
+from model.trainset import ShardError, Shards
+
+REPO = Path(__file__).resolve().parents[2]
+SIZE, SHARD, INPUT = 50, 20, 32
+
+
+@pytest.fixture(scope="module")
+def text() -> TextFeatures:
+    return TextFeatures()
+
+
+def _pack(folder: Path, dataset, text, name="pack", shard=SHARD) -> Path:
+    return trainset.build(folder, name, dataset, INPUT, 1, text, log=lambda m: None, shard_samples=shard)
+
+
+class FailsAt:
+    """A dataset that stops with an error at sample ``at``: an interrupted pack."""
+
+    def __init__(self, dataset, at: int) -> None:
+        self.dataset, self.at = dataset, at
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int):
+        if i == self.at:
+            raise RuntimeError("interrupted")
+        return self.dataset[i]
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory, text) -> Path:
+    return _pack(tmp_path_factory.mktemp("whole"), SyntheticDataset("train", SIZE, seed=3), text)
+
+
+def test_a_pack_interrupted_and_resumed_is_the_pack_made_at_once(whole, tmp_path, text):
+    dataset = SyntheticDataset("train", SIZE, seed=3)
+    with pytest.raises(Exception, match="interrupted"):
+        _pack(tmp_path, FailsAt(dataset, 45), text)  # in the third shard
+    folder = tmp_path / "pack"
+    assert not (folder / trainset.INDEX).exists()
+    assert sorted(p.name for p in folder.iterdir()) == ["shard-00000", "shard-00001", "shard-00002.tmp"]
+    finished = (folder / "shard-00000" / "images.npy").stat().st_mtime_ns
+    assert _pack(tmp_path, dataset, text) == folder
+    assert (folder / "shard-00000" / "images.npy").stat().st_mtime_ns == finished  # not packed again
+    assert _files(folder) == _files(whole)
+
+
+def test_the_pack_holds_the_samples_in_order(whole):
+    pack, dataset = Shards(whole), SyntheticDataset("train", SIZE, seed=3)
+    assert len(pack) == SIZE and [s["samples"] for s in pack.index["shards"]] == [20, 20, 10]
+    idx = [49, 0, 21, 20, 19]
+    got = pack.read(idx, prompts=True)
+    for k, i in enumerate(idx):
+        want = dataset[i]
+        assert got.prompts[k] == want.prompt and got.present[k] == want.present
+        assert len(got.grasps[k]) == len(want.grasps) and got.text[k].dtype == np.float16
+    # read in any order, the same rows
+    again = pack.read(sorted(idx))
+    np.testing.assert_array_equal(got.images[np.argsort(idx)], again.images)
+    with pytest.raises(IndexError):
+        pack.read([SIZE])
+
+
+def test_a_stale_pack_or_shard_is_refused(whole, tmp_path, text):
+    dataset = SyntheticDataset("train", SIZE, seed=3)
+    # the same name packed with another shard size: the index's identity differs
+    with pytest.raises(ShardError, match="stale"):
+        _pack(whole.parent, dataset, text, shard=25)
+    # an unfinished pack beside a shard of another pack
+    folder = tmp_path / "pack"
+    with pytest.raises(Exception, match="interrupted"):
+        _pack(tmp_path, FailsAt(dataset, 25), text)
+    meta_path = folder / "shard-00000" / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["identity"]["text_encoder"] = "another/encoder"
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ShardError, match="shard-00000 is stale.*another/encoder"):
+        _pack(tmp_path, dataset, text)
+
+
+def test_a_half_written_shard_is_refused(whole, tmp_path):
+    import shutil
+
+    copy = tmp_path / "pack"
+    shutil.copytree(whole, copy)
+    Shards(copy).read([0, 25])
+    path = copy / "shard-00001" / "images.npy"
+    path.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(ShardError, match="shard-00001/images.npy is .* bytes, its meta.json says"):
+        Shards(copy).read([25])
+    (copy / trainset.INDEX).unlink()
+    with pytest.raises(ShardError, match="not a complete pack"):
+        Shards(copy)
+
+
+def test_a_sample_keeps_all_its_30_grasps(tmp_path, text):
+    image = np.full((60, 80, 3), 90, np.uint8)
+    many = [Grasp(10 + 2 * k, 20 + k, 12, 4, 3.0 * k) for k in range(30)]
+    samples = [Sample(image, "grasp the long bar", many), Sample(image, "grasp the cube", many[:2])]
+    root = write_folder(tmp_path / "photos", samples, image_format="png", split_of=lambda s: "train")
+    pack = Shards(_pack(tmp_path, FolderDataset(root, "train"), text))
+    got = pack.read([0, 1], prompts=True)
+    counts = {p: len(g) for p, g in zip(got.prompts, got.grasps)}
+    assert counts == {"grasp the long bar": 30, "grasp the cube": 2}
+    batch = batch_of(got)
+    assert batch["grasps"].shape[1] == 30 and sorted(batch["grasp_mask"].sum(1).tolist()) == [2, 30]
+
+
+def test_the_parts_interleave_and_cover_the_pack():
+    parts = [part_indices(10, p, 4) for p in range(4)]
+    assert np.array_equal(np.sort(np.concatenate(parts)), np.arange(10))
+    assert parts[1].tolist() == [1, 5, 9]
+    with pytest.raises(ValueError, match="fewer than its 12 readers"):
+        part_indices(10, 0, 12)
+
+
+def test_draws_follow_the_part_balance(whole):
+    pack = Shards(whole)
+    idx = np.arange(len(pack))
+    names = np.array([sh.parts[j] for sh in map(pack.shard, range(len(pack.index["shards"]))) for j in sh.part_ids])
+    assert len(names) == len(pack)
+    uniform, balanced = pack.draw_weights(idx, 0.0), pack.draw_weights(idx, 0.5)
+    assert np.allclose(uniform, 1)
+    balanced /= balanced.sum()
+    freq = {n: np.mean(names == n) for n in set(names)}
+    share = {n: balanced[names == n].sum() for n in set(names)}
+    rare, common = min(freq, key=freq.get), max(freq, key=freq.get)
+    assert share[rare] > freq[rare] and share[common] < freq[common]
+    assert np.isclose(share[rare] / share[common], (freq[rare] / freq[common]) ** 0.5)
+
+
+def test_one_process_stream_draws_from_the_whole_pack(whole):
+    stream = ShardStream(whole, 16, 0.0, [0])
+    seen = set()
+    for _, batch in zip(range(30), loader(stream, 0, pin_memory=False)):
+        seen.update(batch["index"].tolist())
+        assert batch["image"].shape == (16, 3, INPUT, INPUT)
+    assert seen == set(range(SIZE))
+
+
+def test_two_gloo_processes_with_two_workers_each_read_their_own_parts(whole, tmp_path):
+    out = tmp_path / "seen"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(REPO / "tests" / "model" / "shard_readers.py"), str(whole), str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO,
+                          env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    readers = {}
+    for rank in (0, 1):
+        for worker, seen in json.loads((out / f"rank{rank}.json").read_text()).items():
+            readers[(rank, int(worker))] = set(seen)
+    assert len(readers) == 4
+    for (rank, worker), seen in readers.items():  # each reader drew from its part, and all of it
+        assert seen == set(part_indices(SIZE, rank * 2 + worker, 4).tolist()), (rank, worker)
+    assert set().union(*readers.values()) == set(range(SIZE))
