@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from .data.sources import DataConfig
+from .data.sources import SYNTHETIC, DataConfig
 from .networks import ModelConfig
 
 GRASP_DRAWS = ("coupled", "selective", "uniform")
@@ -40,6 +40,11 @@ class TrainConfig:
     # draw samples with probability ∝ frequency(named part)^-part_balance, so that rare parts
     # (a bottle's cap is named in ~1% of prompts) are seen more often; 0 draws uniformly
     part_balance: float = 0.3
+    # this share of every batch is drawn from the synthetic source's pack of replay_samples
+    # scenes of train_seed (what the default model trained on) while training on another
+    # source: a fine-tune that keeps the kinds it knew (docs/real-data.md, "Fine-tuning")
+    replay: float = 0.0
+    replay_samples: int = 40_000
     # optimisation
     batch_size: int = 64
     lr: float = 1e-3
@@ -103,6 +108,10 @@ class TrainConfig:
 
     def checked(self) -> "TrainConfig":
         self.data.checked()
+        if not 0.0 <= self.replay < 1.0:
+            raise ValueError(f"replay is the share of a batch drawn from the synthetic scenes: in [0, 1), got {self.replay}")
+        if self.replay and self.data.source == SYNTHETIC:
+            raise ValueError("replay draws synthetic scenes beside another data.source; the synthetic source needs none")
         if self.grasp_draw not in GRASP_DRAWS:
             raise ValueError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
         return self

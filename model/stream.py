@@ -8,6 +8,10 @@ its part a reader draws with replacement, each sample with weight frequency(its 
 part)^-part_balance over the whole pack (``Shards.draw_weights``): today's recipe, not a
 per-epoch shuffle. Only the part's draw weights live in memory (8 bytes a sample); images,
 grasps and text features are read from the memory-mapped shards as each batch is drawn.
+
+With a replay pack (a fine-tune's ``replay``), round(replay × batch_size) samples of every
+batch come from that pack, drawn the same way from the reader's part of it, after the
+main pack's.
 """
 
 from __future__ import annotations
@@ -68,9 +72,14 @@ class ShardStream(IterableDataset):
     worker's id seed its draws, so a resumed run that passes its step in ``seed`` draws
     afresh rather than repeating its first batches."""
 
-    def __init__(self, folder: Path, batch_size: int, balance: float, seed: list[int], rank: int = 0, world: int = 1) -> None:
+    def __init__(self, folder: Path, batch_size: int, balance: float, seed: list[int], rank: int = 0, world: int = 1,
+                 replay: Path | None = None, replay_share: float = 0.0) -> None:
         self.folder, self.batch_size, self.balance = Path(folder), batch_size, balance
         self.seed, self.rank, self.world = list(seed), rank, world
+        self.replay = Path(replay) if replay is not None and replay_share > 0 else None
+        self.replayed = round(replay_share * batch_size) if self.replay else 0
+        if self.replay and not 0 < self.replayed < batch_size:
+            raise ValueError(f"replay {replay_share} of a batch of {batch_size} leaves no sample of one of the two packs")
 
     def part(self) -> tuple[int, int]:
         """(this reader's part, the number of parts)."""
@@ -79,15 +88,31 @@ class ShardStream(IterableDataset):
         return self.rank * workers + worker, self.world * workers
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
-        pack = Shards(self.folder)
         part, parts = self.part()
-        idx = part_indices(len(pack), part, parts)
-        p = pack.draw_weights(idx, self.balance)
-        p /= p.sum()
         rng = np.random.default_rng(self.seed + [part])
+        main = _Draws(Shards(self.folder), part, parts, self.balance)
+        replay = _Draws(Shards(self.replay), part, parts, self.balance) if self.replay else None
         while True:
-            drawn = idx[rng.choice(len(idx), self.batch_size, p=p)]
-            yield batch_of(pack.read(drawn)) | {"index": torch.from_numpy(drawn)}  # which samples, for the tests
+            samples, drawn = main.draw(rng, self.batch_size - self.replayed)
+            if replay is not None:
+                more, replayed = replay.draw(rng, self.replayed)
+                samples, drawn = samples + more, np.concatenate([drawn, len(main.pack) + replayed])
+            # "index": which samples (the replay pack's after the main pack's), for the tests
+            yield batch_of(samples) | {"index": torch.from_numpy(drawn)}
+
+
+class _Draws:
+    """Weighted draws with replacement from one reader's part of one pack."""
+
+    def __init__(self, pack: Shards, part: int, parts: int, balance: float) -> None:
+        self.pack = pack
+        self.idx = part_indices(len(pack), part, parts)
+        self.p = pack.draw_weights(self.idx, balance)
+        self.p /= self.p.sum()
+
+    def draw(self, rng: np.random.Generator, n: int) -> tuple[Samples, np.ndarray]:
+        drawn = self.idx[rng.choice(len(self.idx), n, p=self.p)]
+        return self.pack.read(drawn), drawn
 
 
 def loader(stream: ShardStream, workers: int, pin_memory: bool) -> DataLoader:

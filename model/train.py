@@ -248,6 +248,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> Path:
+    cfg.checked()
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     distributed = world > 1
@@ -274,7 +275,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     if main_rank:
         (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
         log(f"data: {describe(cfg.data)}")
-        trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text, log, cfg.shard_samples)
+        trainset.pack(cfg, text, log)
         export_samples.write(run, source, val_samples, cfg.model.input_size, log)
     if distributed:
         dist.barrier()
@@ -354,7 +355,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         save_weights(path, ema, cfg, time_points, {"steps": step, "train_minutes": minutes, "hardware": hardware})
 
     # this rank's batches; a resumed run seeds its draws with its step, so it draws afresh
-    stream = ShardStream(folder, cfg.batch_size, cfg.part_balance, [cfg.seed, step], rank, world)
+    replay = Path(cfg.cache_dir) / trainset.replay_source(cfg)[0] if cfg.replay else None
+    stream = ShardStream(folder, cfg.batch_size, cfg.part_balance, [cfg.seed, step], rank, world, replay, cfg.replay)
     batches = iter(loader(stream, cfg.loader_workers, pin_memory=device.type == "cuda"))
     snapshots = sorted(m for m in cfg.snapshot_minutes if m * 60 >= elapsed_before)
     model.train()

@@ -234,6 +234,13 @@ class Samples:
     text: list[np.ndarray]  # (L_i, D) float16 token features
     prompts: list[str] | None = None  # with ``prompts=True`` only
 
+    def __add__(self, other: "Samples") -> "Samples":
+        """These samples, then ``other``'s (a batch drawn from two packs)."""
+        prompts = self.prompts + other.prompts if self.prompts is not None and other.prompts is not None else None
+        return Samples(np.concatenate([self.images, other.images]), self.grasps + other.grasps,
+                       np.concatenate([self.anchors, other.anchors]), np.concatenate([self.present, other.present]),
+                       self.text + other.text, prompts)
+
 
 class Shards:
     """A complete pack: its index, and samples read by global index (0 .. len - 1, in the
@@ -329,6 +336,48 @@ class Shards:
         return out
 
 
+def replay_source(cfg) -> tuple[str, SyntheticDataset]:
+    """The synthetic scenes a fine-tune on another source replays (``cfg.replay``): the
+    first ``replay_samples`` of ``train_seed``, the same pack the synthetic source makes of
+    that many scenes."""
+    size = cfg.model.input_size
+    return (folder_name("train", cfg.train_seed, cfg.replay_samples, size),
+            SyntheticDataset("train", cfg.replay_samples, seed=cfg.train_seed))
+
+
+def pack(cfg, text_features, log=print) -> tuple[Path, Path | None]:
+    """Pack ``cfg``'s training set (and its replay set, with ``cfg.replay``) into
+    ``cfg.cache_dir``, or go on packing them: (the pack, the replay pack or None)."""
+    name, source, _ = training_source(cfg)
+    cache, size = Path(cfg.cache_dir), cfg.model.input_size
+    folder = build(cache, name, source, size, cfg.data_workers, text_features, log, cfg.shard_samples)
+    if not cfg.replay:
+        return folder, None
+    log(f"replay: {cfg.replay:.0%} of every batch from {cfg.replay_samples} synthetic training scenes")
+    return folder, build(cache, *replay_source(cfg), size, cfg.data_workers, text_features, log, cfg.shard_samples)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m model.trainset --set data.source=... [--set ...]``: pack a training
+    configuration's training set ahead of training, with the same keys as model.train
+    (which packs it too where it is missing, and finds it packed here)."""
+    import argparse
+
+    from .config import load_config
+    from .data.sources import describe
+    from .text import TextFeatures
+
+    parser = argparse.ArgumentParser(description="Pack the training set of a model.train configuration into shards.")
+    parser.add_argument("--config", help="JSON file with TrainConfig fields")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config, args.set)
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    log(f"data: {describe(cfg.data)}")
+    for folder in filter(None, pack(cfg, TextFeatures(), log)):
+        print(folder)
+
+
 def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     """The training samples of ``cfg.data``'s source: (the pack's folder name, the
     dataset to pack, a function giving the validation samples, made one at a time as they
@@ -349,3 +398,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     identity = json.dumps({"data": folders, "keys": train.keys}, sort_keys=True)
     return (source_folder_name(data.source, identity, len(train), size), train,
             lambda: (at_input_size(s, size) for s in val))
+
+
+if __name__ == "__main__":
+    main()

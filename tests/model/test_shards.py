@@ -14,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from core.grasp import Grasp
 from model import trainset
+from model.config import TrainConfig, apply_overrides
 from model.data.folder import FolderDataset, write_folder
 from model.data.sample import Sample
 from model.data.synthetic import SyntheticDataset
@@ -135,6 +137,26 @@ def test_a_sample_keeps_all_its_30_grasps(tmp_path, text):
     assert batch["grasps"].shape[1] == 30 and sorted(batch["grasp_mask"].sum(1).tolist()) == [2, 30]
 
 
+def test_the_pack_command_packs_a_training_configuration_ahead_of_training(tmp_path):
+    """``python -m model.trainset`` with model.train's keys: the folder it prints is the
+    complete pack of the source's training split, where model.train looks for it."""
+    samples = [Sample(np.full((40, 40, 3), 10 * k, np.uint8), f"grasp thing {k}", [Grasp(20, 20, 10, 4, 9.0 * k)])
+               for k in range(12)]
+    root = write_folder(tmp_path / "photos", samples, image_format="png", split_of=lambda s: "train")
+    keys = ["data.source=folder", f"data.root={root}", f"model.input_size={INPUT}", f"cache_dir={tmp_path / 'cache'}",
+            "data_workers=1", "shard_samples=5"]
+    done = subprocess.run([sys.executable, "-m", "model.trainset", *[a for kv in keys for a in ("--set", kv)]], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    folder = Path(done.stdout.strip())
+    assert folder == tmp_path / "cache" / trainset.training_source(apply_overrides(TrainConfig(), keys))[0]
+    pack = Shards(folder)
+    train_split = FolderDataset(root, "train")
+    assert len(pack) == len(train_split) - len(trainset.sources.validation_keys(train_split.keys))
+    assert [s["samples"] for s in pack.index["shards"]] == [5] * (len(pack) // 5) + ([len(pack) % 5] if len(pack) % 5 else [])
+    assert "data: folder" in done.stderr and "packed" in done.stderr
+
+
 def test_the_parts_interleave_and_cover_the_pack():
     parts = [part_indices(10, p, 4) for p in range(4)]
     assert np.array_equal(np.sort(np.concatenate(parts)), np.arange(10))
@@ -182,3 +204,22 @@ def test_two_gloo_processes_with_two_workers_each_read_their_own_parts(whole, tm
     for (rank, worker), seen in readers.items():  # each reader drew from its part, and all of it
         assert seen == set(part_indices(SIZE, rank * 2 + worker, 4).tolist()), (rank, worker)
     assert set().union(*readers.values()) == set(range(SIZE))
+
+
+def test_a_replay_share_of_every_batch_comes_from_the_replay_pack(whole, tmp_path, text):
+    """A fine-tune's replay: round(share × batch) samples of each batch from the second
+    pack, after the main pack's, each as that pack holds it."""
+    replay = _pack(tmp_path, SyntheticDataset("train", 30, seed=99), text, name="replay")
+    stream = ShardStream(whole, 10, 0.0, [0], replay=replay, replay_share=0.3)
+    main, other = Shards(whole), Shards(replay)
+    seen = set()
+    for _, batch in zip(range(100), loader(stream, 0, pin_memory=False)):  # 300 replayed draws of 30 samples
+        index = batch["index"].numpy()
+        assert (index[:7] < SIZE).all() and (index[7:] >= SIZE).all()
+        seen.update(index[7:] - SIZE)
+        expected = batch_of(main.read(index[:7]) + other.read(index[7:] - SIZE))
+        for key in ("image", "grasps", "text"):
+            assert torch.equal(batch[key], expected[key]), key
+    assert seen == set(range(30))
+    with pytest.raises(ValueError, match="leaves no sample"):
+        ShardStream(whole, 10, 0.0, [0], replay=replay, replay_share=0.99)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 
+import cv2
 import numpy as np
 import pytest
 
@@ -12,7 +13,7 @@ from core.grasp import Grasp
 from model.data import Sample, SyntheticDataset
 from model.data.synthetic import dataset as synthetic
 from model.data.synthetic import prompts
-from model.data.synthetic.objects import CATALOGUE, CATEGORIES, COLOURS
+from model.data.synthetic.objects import CATALOGUE, CATEGORIES, COLOURS, NOVEL_CATEGORIES
 
 N = 300  # samples per split for the statistical checks
 
@@ -32,6 +33,29 @@ def test_catalogue_is_rich_enough():
     with_parts = [c for c in CATEGORIES if CATALOGUE[c].nameable_parts]
     assert {"mug", "knife", "spoon", "bottle"} <= set(with_parts)
     assert {"handle", "neck", "cap", "blade", "head"} <= {p for c in with_parts for p in CATALOGUE[c].nameable_parts}
+
+
+def test_a_novel_kind_is_drawn_only_where_asked_for(samples):
+    """Scissors: a shape of its own, kept out of the fixed splits and of the default
+    training scenes, and the target of every present sample of a set asked for them."""
+    assert "scissors" in NOVEL_CATEGORIES and "scissors" not in CATEGORIES
+    assert all(o["category"] != "scissors" for split in samples.values() for s in split for o in s.meta["objects"])
+    scissors = SyntheticDataset("train", 40, seed=5, categories=("scissors",))
+    present = [s for s in scissors if s.present]
+    assert len(present) >= 30 and all(s.meta["category"] == "scissors" for s in present)
+    assert {s.meta["part"] for s in present} >= {None, "handle", "blade"}
+    for s in present:
+        assert _words(s.prompt, "scissors") or _words(s.prompt, "pair of scissors") or s.meta["prompt_kind"] != "category"
+        for g in s.grasps:  # every grasp's jaws close on the scissors
+            rect = np.zeros(s.mask.shape, np.uint8)
+            cv2.fillPoly(rect, [np.round(g.corners()).astype(np.int32)], 1)
+            assert (rect.astype(bool) & s.mask).sum() > 0.2 * rect.sum(), (s.prompt, g)
+        assert s.grasps
+    assert any(o["category"] != "scissors" for s in scissors for o in s.meta["objects"])  # distractors of the old kinds
+    with pytest.raises(ValueError, match="test_unseen"):
+        SyntheticDataset("test_unseen", 4, categories=("scissors",))
+    with pytest.raises(ValueError, match="categories must be some of"):
+        SyntheticDataset("train", 4, categories=("fork",))
 
 
 def test_same_index_gives_the_same_sample():

@@ -17,6 +17,7 @@ from core.sampler import check_time_points
 from core.schedule import NoiseSchedule
 from model.config import TrainConfig, apply_overrides
 from model.data.synthetic import SyntheticDataset
+from model.data.synthetic.copy import main as copy_main
 from model.predict import Predictor
 from model.text import TextFeatures
 from bench.common import cpu_flags
@@ -205,6 +206,28 @@ def test_fine_tune_from_weights_switches_refine_on(trained, tmp_path):
     assert tuned.cfg.refine and tuned.consistency.refine_in.weight.abs().sum() > 0  # the branch trained
     with pytest.raises(ValueError, match="regression"):
         train(tiny_config(tmp_path / "wrong", f"init_from={start}", "objective=regression", "max_steps=1"))
+
+
+def test_fine_tune_on_a_folder_of_a_new_kind_with_replay(trained, tmp_path):
+    """"Teach it my objects": a few steps from a trained model.pt on a folder dataset of a
+    kind the start never saw (scissors), half of each batch replayed synthetic scenes."""
+    photos = tmp_path / "scissors"
+    copy_main(["--layout", "folder", "--out", str(photos), "--kinds", "scissors", "--train", "40", "--val", "8",
+               "--test", "0", "--workers", "1"])
+    start = trained / WEIGHTS
+    folder = ["data.source=folder", f"data.root={photos}", f"data.splits_dir={photos / 'splits'}", "data.val_split=val"]
+    run = train(tiny_config(tmp_path, f"init_from={start}", *folder, "replay=0.5", "replay_samples=240",
+                            "max_steps=6", "log_every=1", "tune_steps=1")).parent
+    config = json.loads((run / "config.json").read_text())
+    assert config["init_from"] == str(start) and config["replay"] == 0.5 and config["data"]["source"] == "folder"
+    rows = [r for r in _log(run) if r["kind"] == "train"]
+    assert len(rows) == 6 and all(np.isfinite(r["loss"]) for r in rows)
+    tuned, _, record = load_weights(run / WEIGHTS)
+    assert record["steps"] == 6
+    before = load_weights(start)[0].state_dict()
+    assert any(not torch.equal(v, before[k]) for k, v in tuned.state_dict().items())  # it trained
+    with pytest.raises(ValueError, match="replay"):
+        train(tiny_config(tmp_path / "synthetic", "replay=0.5", "max_steps=1"))
 
 
 def test_ddp_with_two_cpu_processes(tmp_path):

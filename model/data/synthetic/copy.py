@@ -24,6 +24,12 @@ scenes of the synthetic train split, seed ``--train-seed``), ``val.txt`` (``--va
 of ``--val-seed``: the synthetic source's validation set) and ``test_seen.txt`` /
 ``test_unseen.txt`` (Grasp-Anything++) or ``test.txt`` (folder: the test_unseen scenes),
 each in the synthetic index order, which the readers and the packer keep.
+
+``--kinds scissors`` draws every target from those kinds (``objects.NOVEL_CATEGORIES``:
+kinds the default model never saw; distractors are of every kind), the test scenes then
+from the test_seen seed: a set to fine-tune on (docs/real-data.md, "Fine-tuning").
+
+    python -m model.data.synthetic.copy --layout folder --out data/scissors --kinds scissors --train 300 --val 100 --test 300
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ import numpy as np
 
 from ..sample import Sample
 from .dataset import SyntheticDataset
+from .objects import CATALOGUE
 
 IMAGE_SIZE = 416  # Grasp-Anything's images
 LAYOUTS = ("grasp-anything++", "folder")
@@ -51,7 +58,7 @@ def _sets(args) -> list[tuple[str, str, int, int]]:
     """(list name, synthetic split, seed, count) of each split list."""
     out = [("train", "train", args.train_seed, args.train), ("val", "train", args.val_seed, args.val)]
     if args.layout == "folder":
-        out += [("test", "test_unseen", None, args.test)]
+        out += [("test", "test_seen" if args.kinds else "test_unseen", None, args.test)]
     else:
         out += [("test_seen", "test_seen", None, args.test), ("test_unseen", "test_unseen", None, args.test)]
     return [s for s in out if s[3] > 0]  # --val 0: no list of validation keys
@@ -128,7 +135,7 @@ def _rendered(dataset: SyntheticDataset, workers: int, log, name: str):
             yield s
 
 
-def write_folder_copy(out: Path, sets, workers: int, log=print) -> dict[str, int]:
+def write_folder_copy(out: Path, sets, workers: int, log=print, categories=None) -> dict[str, int]:
     import json
 
     from ..folder import LABELS_FILE, write_folder
@@ -136,7 +143,7 @@ def write_folder_copy(out: Path, sets, workers: int, log=print) -> dict[str, int
     def samples():
         for name, split, seed, count in sets:
             role = "test" if name == "test" else "train"
-            for s in _rendered(SyntheticDataset(split, count, seed=seed), workers, log, name):
+            for s in _rendered(SyntheticDataset(split, count, seed=seed, categories=categories), workers, log, name):
                 s.meta["list"], s.meta["role"] = name, role
                 yield s
 
@@ -167,15 +174,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--val-seed", type=int, default=7_000_001, help="the synthetic source's val_seed")
     parser.add_argument("--test", type=int, default=1000, help="scenes of each test split (1000)")
     parser.add_argument("--masks", action="store_true", help="grasp-anything++: also write part_mask/ (416x416 uint8 each)")
+    parser.add_argument("--kinds", nargs="+", choices=sorted(CATALOGUE), default=None,
+                        help="draw every target from these kinds (e.g. scissors, which the default model never saw)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
+    if args.kinds and args.layout != "folder":
+        parser.error("--kinds writes the folder layout only (a fine-tuning set): add --layout folder")
     if args.out.exists():
         parser.error(f"{args.out} exists: give a new folder")
     (args.out / "splits").mkdir(parents=True)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     sets = _sets(args)
     if args.layout == "folder":
-        counts = write_folder_copy(args.out, sets, args.workers, log)
+        counts = write_folder_copy(args.out, sets, args.workers, log, args.kinds)
     else:
         counts = write_grasp_anything(args.out, sets, args.masks, args.workers, log)
     print(f"wrote {args.layout} at {args.out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))

@@ -22,7 +22,7 @@ from core.grasp import Grasp
 
 from ..sample import Sample
 from . import prompts
-from .objects import CATEGORIES, COLOURS
+from .objects import CATALOGUE, CATEGORIES, COLOURS
 from .scene import Scene, random_scene, render
 
 DATASET_VERSION = "synthetic-v1"
@@ -65,6 +65,10 @@ class SyntheticDataset:
     - ``seed``: defaults to the split's recorded seed; another seed gives another set.
     - ``absent_fraction``: share of prompts that name an object not in the scene.
     - ``cache_dir``: when given, rendered samples are stored there and read back.
+    - ``categories``: the kinds a target is drawn from (default ``CATEGORIES``); other
+      kinds, such as ``NOVEL_CATEGORIES``, make scenes of objects the default model never
+      saw (distractors then come from both). Not with ``test_unseen``, whose held-out
+      combinations name the default kinds.
     """
 
     def __init__(
@@ -76,6 +80,7 @@ class SyntheticDataset:
         seed: int | None = None,
         absent_fraction: float = ABSENT_FRACTION,
         cache_dir: str | Path | None = None,
+        categories: tuple[str, ...] | None = None,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
@@ -83,6 +88,14 @@ class SyntheticDataset:
             raise ValueError(f"image_size must be at least 16 pixels, got {image_size}")
         if not 0.0 <= absent_fraction < 1.0:
             raise ValueError(f"absent_fraction must be in [0, 1), got {absent_fraction}")
+        self.categories = CATEGORIES if categories is None else tuple(categories)
+        unknown = [c for c in self.categories if c not in CATALOGUE]
+        if unknown or not self.categories:
+            raise ValueError(f"categories must be some of {', '.join(CATALOGUE)}; got {', '.join(categories) or 'none'}")
+        if self.categories != CATEGORIES and split == "test_unseen":
+            raise ValueError("test_unseen holds out combinations of the default categories: use another split with categories")
+        # distractors: the default kinds and the asked-for ones (the default kinds alone by default)
+        self._distractor_kinds = CATEGORIES + tuple(c for c in self.categories if c not in CATEGORIES)
         self.split = split
         self.size = DEFAULT_SIZES[split] if size is None else int(size)
         if self.size <= 0:
@@ -93,6 +106,8 @@ class SyntheticDataset:
         self.cache_dir = None
         if cache_dir is not None:
             name = f"{DATASET_VERSION}-{split}-seed{self.seed}-absent{self.absent_fraction:g}-{self.image_size}px"
+            if self.categories != CATEGORIES:
+                name += "-" + "-".join(self.categories)
             self.cache_dir = Path(cache_dir) / name
             self.cache_dir.mkdir(parents=True, exist_ok=True)
 
@@ -142,11 +157,11 @@ class SyntheticDataset:
         if heldout == "combination":
             category, colour = sorted(prompts.HELDOUT_COMBINATIONS)[rng.integers(len(prompts.HELDOUT_COMBINATIONS))]
         else:
-            pairs = [(c, k) for c in CATEGORIES for k in COLOURS if seen_combination(c, k)]
+            pairs = [(c, k) for c in self.categories for k in COLOURS if seen_combination(c, k)]
             category, colour = pairs[rng.integers(len(pairs))]
         kinds = [(category, colour)]
         for _ in range(int(rng.integers(0, MAX_OBJECTS))):
-            kinds.append(_distractor(kinds, category, colour, allowed, rng))
+            kinds.append(_distractor(kinds, category, colour, allowed, rng, self._distractor_kinds))
         return random_scene(kinds, rng)
 
     def sample(self, index: int, target: int | None = None) -> Sample:
@@ -209,7 +224,8 @@ class SyntheticDataset:
         return digest.hexdigest()
 
 
-def _distractor(kinds, category: str, colour: str, allowed, rng: np.random.Generator) -> tuple[str, str]:
+def _distractor(kinds, category: str, colour: str, allowed, rng: np.random.Generator,
+                categories: tuple[str, ...] = CATEGORIES) -> tuple[str, str]:
     """Another object; often it shares the target's category or colour, so that the prompt
     has to be read to tell them apart. Never an exact twin of an object already there."""
     for _ in range(50):
@@ -217,9 +233,9 @@ def _distractor(kinds, category: str, colour: str, allowed, rng: np.random.Gener
         if u < SHARE_PROBABILITY:
             pick = (category, str(rng.choice(list(COLOURS))))
         elif u < 2 * SHARE_PROBABILITY:
-            pick = (str(rng.choice(list(CATEGORIES))), colour)
+            pick = (str(rng.choice(list(categories))), colour)
         else:
-            pick = (str(rng.choice(list(CATEGORIES))), str(rng.choice(list(COLOURS))))
+            pick = (str(rng.choice(list(categories))), str(rng.choice(list(COLOURS))))
         if pick not in kinds and allowed(*pick):
             return pick
     raise AssertionError("no distractor found in 50 draws")  # 72 combinations, at most 5 used

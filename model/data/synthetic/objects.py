@@ -193,7 +193,31 @@ def _pen() -> ObjectModel:
     )
 
 
+def _scissors() -> ObjectModel:
+    # Two finger loops on the left, two closed blades crossing at a pivot on the right: a
+    # shape none of the kinds above has. Taken by the handle, the jaws close on both loops
+    # at once (across the pair); by the blade, across the closed blades.
+    shank = np.array([[-0.35, -0.22], [-0.05, -0.04]])
+    upper = np.array([[-0.1, -0.12], [1.0, -0.01], [-0.1, 0.03]])
+    return ObjectModel(
+        "scissors",
+        (
+            Part("handle", (Shape(_ellipse(-0.6, -0.3, 0.3, 0.22).points, 0.1), Shape(_ellipse(-0.6, 0.3, 0.3, 0.22).points, 0.1),
+                            Shape(shank, 0.1), Shape(shank * [1, -1], 0.1)),
+                 _across_x((-0.65, -0.5), 0.0, 1.3, 0.3)),
+            Part("blade", (Shape(upper), Shape(upper * [1, -1])), _across_x((0.3, 0.55), 0.0, 0.45, 0.22), METAL),
+            Part("pivot", (_ellipse(0.0, 0.0, 0.07, 0.07, 12),), (), DARK_METAL),
+        ),
+        ("handle", "blade"),
+    )
+
+
 CATALOGUE: dict[str, ObjectModel] = {
-    m.category: m for m in (_mug(), _knife(), _spoon(), _bottle(), _ball(), _box(), _banana(), _hammer(), _pen())
+    m.category: m
+    for m in (_mug(), _knife(), _spoon(), _bottle(), _ball(), _box(), _banana(), _hammer(), _pen(), _scissors())
 }
-CATEGORIES: tuple[str, ...] = tuple(CATALOGUE)
+# The kinds the fixed splits and the default model's training draw from. NOVEL_CATEGORIES
+# are drawn only where asked for (``SyntheticDataset(categories=...)``): kinds the default
+# model never saw, to fine-tune it on (docs/real-data.md, "Fine-tuning").
+NOVEL_CATEGORIES: tuple[str, ...] = ("scissors",)
+CATEGORIES: tuple[str, ...] = tuple(c for c in CATALOGUE if c not in NOVEL_CATEGORIES)

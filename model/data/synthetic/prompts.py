@@ -59,6 +59,7 @@ SEEN_NOUNS: dict[str, tuple[str, ...]] = {
     "banana": ("banana",),
     "hammer": ("hammer",),
     "pen": ("pen",),
+    "scissors": ("scissors", "pair of scissors"),
 }
 UNSEEN_NOUNS: dict[str, tuple[str, ...]] = {
     "mug": ("cup",),
@@ -70,6 +71,7 @@ UNSEEN_NOUNS: dict[str, tuple[str, ...]] = {
     "banana": ("fruit",),
     "hammer": ("mallet",),
     "pen": ("marker",),
+    "scissors": ("shears",),
 }
 SEEN_PART_NOUNS = {"handle": "handle", "body": "body", "blade": "blade", "head": "head", "neck": "neck", "cap": "cap"}
 UNSEEN_PART_NOUNS = {"handle": "grip", "cap": "lid"}

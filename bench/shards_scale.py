@@ -1,0 +1,126 @@
+"""Does memory stay flat as the training set grows? The packer and a training process on
+synthetic scenes written in the Grasp-Anything++ layout, at two sizes (5,000 and 50,000
+scenes by default): the packer's throughput and the anonymous memory (RssAnon: what the
+processes hold themselves, not the page cache) of its main process and its workers, then a
+training step's rate and the RssAnon of the trainer and its DataLoader worker.
+
+    .venv/bin/python -m bench.shards_scale                       # 5,000 and 50,000 scenes (~25 min on 2 cores)
+    .venv/bin/python -m bench.shards_scale --scenes 500 2000 --steps 10   # a quick look
+
+Each command runs as its own process, sampled every 0.1 s from /proc (every descendant
+too); a copy or a pack that exists is reused, so a rerun measures only the training. Run it
+on an otherwise idle machine: the rates are only comparable within one run. Prints a table
+and writes it, with every figure, to ``--out`` (bench/results/shards_scale.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PY = sys.executable
+TRAIN_KEYS = ["max_minutes=100000", "eval_every_minutes=100000", "checkpoint_every_minutes=100000", "log_every=5"]
+
+
+def _rss_anon_kib(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("RssAnon:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return []
+    out = [int(k) for k in kids]
+    return out + [g for k in out for g in _children(k)]
+
+
+def measured(args: list[str], log: Path) -> dict:
+    """Run ``args``, appending its output to ``log``; (wall seconds, the main process's peak
+    RssAnon and the largest peak among its descendants, MiB)."""
+    print(f"$ {' '.join(args)}  (log: {log})", flush=True)
+    peaks: dict[int, int] = {}
+    start = time.perf_counter()
+    with open(log, "a") as f:
+        proc = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT)
+        while proc.poll() is None:
+            for pid in [proc.pid] + _children(proc.pid):
+                kib = _rss_anon_kib(pid)
+                if kib is not None:
+                    peaks[pid] = max(peaks.get(pid, 0), kib)
+            time.sleep(0.1)
+    if proc.returncode:
+        sys.exit(f"{args[2]} failed ({proc.returncode}): see {log}")
+    workers = [v for pid, v in peaks.items() if pid != proc.pid]
+    return {"seconds": round(time.perf_counter() - start, 1), "main_rss_anon_mib": round(peaks.get(proc.pid, 0) / 1024, 1),
+            "worker_rss_anon_mib": round(max(workers, default=0) / 1024, 1), "workers_seen": len(workers)}
+
+
+def step_rate(run: Path, skip: int) -> float:
+    """Steps a second over the logged steps after the first ``skip`` (warm-up: kernels built)."""
+    rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    rows = [r for r in rows if r.get("kind") == "train" and r["step"] > skip]
+    (a, b) = rows[0], rows[-1]
+    return (b["step"] - a["step"]) / (60 * (b["minutes"] - a["minutes"]))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenes", type=int, nargs="+", default=[5_000, 50_000])
+    parser.add_argument("--steps", type=int, default=60, help="training steps at each size")
+    parser.add_argument("--work", type=Path, default=Path("runs/shards-scale"), help="copies, packs and runs go here")
+    parser.add_argument("--out", type=Path, default=Path("bench/results/shards_scale.json"))
+    args = parser.parse_args(argv)
+    args.work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for n in args.scenes:
+        copy, cache, run = args.work / f"copy-{n}", args.work / "cache", args.work / f"run-{n}"
+        if not (copy / "splits" / "test_unseen.txt").exists():
+            if copy.exists():
+                sys.exit(f"{copy} is a half-written copy: remove it and run again")
+            subprocess.run([PY, "-m", "model.data.synthetic.copy", "--layout", "grasp-anything++", "--out", str(copy),
+                            "--train", str(n), "--val", "200", "--test", "10"], check=True)
+        source = ["data.source=grasp-anything++", f"data.root={copy / 'images'}", f"data.annotations_root={copy / 'annotations'}",
+                  f"data.splits_dir={copy / 'splits'}", "data.val_split=val", f"cache_dir={cache}"]
+        sets = lambda keys: [a for kv in keys for a in ("--set", kv)]  # noqa: E731
+        packed = measured([PY, "-m", "model.trainset", *sets(source)], args.work / f"pack-{n}.log")
+        folder = Path((args.work / f"pack-{n}.log").read_text().strip().splitlines()[-1])
+        index = json.loads((folder / "index.json").read_text())
+        disk = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+        if run.exists():
+            subprocess.run(["rm", "-rf", str(run)], check=True)
+        trained = measured([PY, "-m", "model.train", *sets(source + TRAIN_KEYS + [f"max_steps={args.steps}", f"run_dir={run}"])],
+                           args.work / f"train-{n}.log")
+        rows.append({"scenes": n, "samples": index["samples"], "pack_disk_mib": round(disk / 2**20, 1), "pack": packed,
+                     "pack_samples_per_s": round(index["samples"] / packed["seconds"], 1) if "already packed" not in
+                     (args.work / f"pack-{n}.log").read_text() else None,
+                     "train": trained, "steps_per_s": round(step_rate(run, 10), 3)})
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"rows": rows, "steps": args.steps}, indent=1))
+    print(f"{'scenes':>8} {'samples':>8} {'disk MiB':>9} {'pack/s':>7} {'pack main':>10} {'pack worker':>12} "
+          f"{'steps/s':>8} {'train main':>11} {'loader':>7}   (RssAnon peaks, MiB)")
+    for r in rows:
+        rate = f"{r['pack_samples_per_s']:7.1f}" if r["pack_samples_per_s"] else "  (was)"
+        print(f"{r['scenes']:8d} {r['samples']:8d} {r['pack_disk_mib']:9.1f} {rate} {r['pack']['main_rss_anon_mib']:10.1f} "
+              f"{r['pack']['worker_rss_anon_mib']:12.1f} {r['steps_per_s']:8.3f} {r['train']['main_rss_anon_mib']:11.1f} "
+              f"{r['train']['worker_rss_anon_mib']:7.1f}")
+    if len(rows) > 1:
+        a, b = rows[0], rows[-1]
+        for what, key in (("packer main", ("pack", "main_rss_anon_mib")), ("packer worker", ("pack", "worker_rss_anon_mib")),
+                          ("trainer", ("train", "main_rss_anon_mib")), ("loader worker", ("train", "worker_rss_anon_mib"))):
+            x, y = a[key[0]][key[1]], b[key[0]][key[1]]
+            print(f"{what}: {y / x - 1:+.1%} from {a['scenes']} to {b['scenes']} scenes")
+
+
+if __name__ == "__main__":
+    main()
