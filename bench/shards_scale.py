@@ -2,7 +2,8 @@
 synthetic scenes written in the Grasp-Anything++ layout, at two sizes (5,000 and 50,000
 scenes by default): the packer's throughput and the anonymous memory (RssAnon: what the
 processes hold themselves, not the page cache) of its main process and its workers, then a
-training step's rate and the RssAnon of the trainer and its DataLoader worker.
+training step's rate and the RssAnon of the trainer and its DataLoader worker, and the
+samples a second one reader makes into batches (what one loader worker can feed a GPU).
 
     .venv/bin/python -m bench.shards_scale                       # 5,000 and 50,000 scenes (~25 min on 2 cores)
     .venv/bin/python -m bench.shards_scale --scenes 500 2000 --steps 10   # a quick look
@@ -23,7 +24,8 @@ import time
 from pathlib import Path
 
 PY = sys.executable
-TRAIN_KEYS = ["max_minutes=100000", "eval_every_minutes=100000", "checkpoint_every_minutes=100000", "log_every=5"]
+TRAIN_KEYS = ["max_minutes=100000", "eval_every_minutes=100000", "checkpoint_every_minutes=100000", "log_every=5",
+              "tune_steps=1"]  # the time points are not what is measured
 
 
 def _rss_anon_kib(pid: int) -> int | None:
@@ -74,6 +76,19 @@ def step_rate(run: Path, skip: int) -> float:
     return (b["step"] - a["step"]) / (60 * (b["minutes"] - a["minutes"]))
 
 
+def read_rate(folder: Path, batch_size: int = 64, batches: int = 40) -> float:
+    """Samples a second one reader draws and makes into batches (``model.stream``, in this
+    process, no model): what one DataLoader worker can feed a trainer, here."""
+    from model.stream import ShardStream
+
+    stream = iter(ShardStream(folder, batch_size, 0.3, [0]))
+    next(stream)  # opens the shards
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(stream)
+    return batches * batch_size / (time.perf_counter() - start)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", type=int, nargs="+", default=[5_000, 50_000])
@@ -93,6 +108,7 @@ def main(argv: list[str] | None = None) -> None:
         source = ["data.source=grasp-anything++", f"data.root={copy / 'images'}", f"data.annotations_root={copy / 'annotations'}",
                   f"data.splits_dir={copy / 'splits'}", "data.val_split=val", f"cache_dir={cache}"]
         sets = lambda keys: [a for kv in keys for a in ("--set", kv)]  # noqa: E731
+        began = time.time()
         packed = measured([PY, "-m", "model.trainset", *sets(source)], args.work / f"pack-{n}.log")
         folder = Path((args.work / f"pack-{n}.log").read_text().strip().splitlines()[-1])
         index = json.loads((folder / "index.json").read_text())
@@ -102,18 +118,20 @@ def main(argv: list[str] | None = None) -> None:
         trained = measured([PY, "-m", "model.train", *sets(source + TRAIN_KEYS + [f"max_steps={args.steps}", f"run_dir={run}"])],
                            args.work / f"train-{n}.log")
         rows.append({"scenes": n, "samples": index["samples"], "pack_disk_mib": round(disk / 2**20, 1), "pack": packed,
-                     "pack_samples_per_s": round(index["samples"] / packed["seconds"], 1) if "already packed" not in
-                     (args.work / f"pack-{n}.log").read_text() else None,
-                     "train": trained, "steps_per_s": round(step_rate(run, 10), 3)})
+                     # a pack made by an earlier run is reused, and its rate not measured
+                     "pack_samples_per_s": round(index["samples"] / packed["seconds"], 1)
+                     if (folder / "index.json").stat().st_mtime >= began else None,
+                     "train": trained, "steps_per_s": round(step_rate(run, args.steps // 4), 3),
+                     "reader_samples_per_s": round(read_rate(folder), 1)})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": rows, "steps": args.steps}, indent=1))
     print(f"{'scenes':>8} {'samples':>8} {'disk MiB':>9} {'pack/s':>7} {'pack main':>10} {'pack worker':>12} "
-          f"{'steps/s':>8} {'train main':>11} {'loader':>7}   (RssAnon peaks, MiB)")
+          f"{'steps/s':>8} {'train main':>11} {'loader':>7} {'read/s':>7}   (RssAnon peaks, MiB)")
     for r in rows:
         rate = f"{r['pack_samples_per_s']:7.1f}" if r["pack_samples_per_s"] else "  (was)"
         print(f"{r['scenes']:8d} {r['samples']:8d} {r['pack_disk_mib']:9.1f} {rate} {r['pack']['main_rss_anon_mib']:10.1f} "
               f"{r['pack']['worker_rss_anon_mib']:12.1f} {r['steps_per_s']:8.3f} {r['train']['main_rss_anon_mib']:11.1f} "
-              f"{r['train']['worker_rss_anon_mib']:7.1f}")
+              f"{r['train']['worker_rss_anon_mib']:7.1f} {r['reader_samples_per_s']:7.0f}")
     if len(rows) > 1:
         a, b = rows[0], rows[-1]
         for what, key in (("packer main", ("pack", "main_rss_anon_mib")), ("packer worker", ("pack", "worker_rss_anon_mib")),

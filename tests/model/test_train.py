@@ -18,6 +18,7 @@ from core.schedule import NoiseSchedule
 from model.config import TrainConfig, apply_overrides
 from model.data.synthetic import SyntheticDataset
 from model.data.synthetic.copy import main as copy_main
+from model.finetune import RECIPE, finetune_config
 from model.predict import Predictor
 from model.text import TextFeatures
 from bench.common import cpu_flags
@@ -216,16 +217,22 @@ def test_fine_tune_on_a_folder_of_a_new_kind_with_replay(trained, tmp_path):
                "--test", "0", "--workers", "1"])
     start = trained / WEIGHTS
     folder = ["data.source=folder", f"data.root={photos}", f"data.splits_dir={photos / 'splits'}", "data.val_split=val"]
-    run = train(tiny_config(tmp_path, f"init_from={start}", *folder, "replay=0.5", "replay_samples=240",
-                            "max_steps=6", "log_every=1", "tune_steps=1")).parent
+    # the start's own configuration (its cache_dir holds the 240 scenes it trained on), then RECIPE
+    cfg = finetune_config(start, folder + [f"run_dir={tmp_path / 'run'}", "replay_samples=240", "max_steps=6",
+                                           "log_every=1", "tune_steps=1", "warmup_steps=2"])
+    assert cfg.model.to_dict() == load_weights(start)[2]["model_config"]  # the start's architecture
+    run = train(cfg).parent
     config = json.loads((run / "config.json").read_text())
-    assert config["init_from"] == str(start) and config["replay"] == 0.5 and config["data"]["source"] == "folder"
+    assert config["init_from"] == str(start) and config["data"]["source"] == "folder"
+    assert {k: config[k] for k in ("replay", "lr", "ema_decay")} == {k: RECIPE[k] for k in ("replay", "lr", "ema_decay")}
     rows = [r for r in _log(run) if r["kind"] == "train"]
     assert len(rows) == 6 and all(np.isfinite(r["loss"]) for r in rows)
     tuned, _, record = load_weights(run / WEIGHTS)
     assert record["steps"] == 6
     before = load_weights(start)[0].state_dict()
     assert any(not torch.equal(v, before[k]) for k, v in tuned.state_dict().items())  # it trained
+    with pytest.raises(ValueError, match="give the data to fine-tune on"):
+        finetune_config(start, [])
     with pytest.raises(ValueError, match="replay"):
         train(tiny_config(tmp_path / "synthetic", "replay=0.5", "max_steps=1"))
 

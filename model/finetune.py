@@ -1,0 +1,67 @@
+"""Teach a trained model your objects: fine-tune its ``model.pt`` on a dataset of your own
+(a folder of labelled photos, or any ``data.source``) with the recipe below, which keeps
+what it knew of the synthetic kinds by replaying them.
+
+    python -m model.finetune --set data.source=folder --set data.root=photos --set run_dir=runs/mine
+    python -m model.finetune --start runs/other/model.pt --set ... --set max_steps=1200   # any key of model.train
+    python -m model.finetune --set ... --resume                                          # go on from run_dir's checkpoint
+
+The run's configuration is the start model's own (its architecture, schedule and losses,
+from the ``train_config`` its model.pt records), then ``RECIPE``, then your ``--set`` keys.
+docs/real-data.md, "Fine-tuning", gives what the recipe was measured to do.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from .config import TrainConfig, apply_overrides
+from .data.sources import SYNTHETIC
+from .train import read_record, train
+
+DEFAULT_START = "models/default/model.pt"
+# The recipe, measured on 300 scenes of a kind the default model never saw
+# (docs/real-data.md, "Fine-tuning"):
+RECIPE = {
+    "replay": 0.5,  # half of each batch replays the synthetic training scenes: without it the old kinds are forgotten
+    "lr": 4e-4,  # under half of training from scratch: the start's features are adapted, not replaced
+    "warmup_steps": 50,
+    "min_lr": 1e-5,
+    "ema_decay": 0.99,  # the evaluated weights follow the last ~100 steps (0.999 would lag ~1,000)
+    "max_steps": 1200,
+    "max_minutes": 1000.0,  # the steps decide, not the clock
+    "eval_every_minutes": 1000.0,  # the time points are tuned at the end
+    "snapshot_minutes": (),
+}
+
+
+def finetune_config(start: str | Path, overrides: list[str]) -> TrainConfig:
+    """The start model's training configuration, then RECIPE, then ``overrides``."""
+    record = read_record(start)
+    cfg = replace(TrainConfig.from_dict(record["train_config"]), init_from=str(start), **RECIPE)
+    cfg = apply_overrides(cfg, overrides)
+    if cfg.data.source == SYNTHETIC:
+        raise ValueError("give the data to fine-tune on, e.g. --set data.source=folder --set data.root=PHOTOS "
+                         "(docs/real-data.md); the synthetic source is what the start model trained on")
+    return cfg.checked()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Fine-tune a trained model.pt on your own data (model.finetune's RECIPE).")
+    parser.add_argument("--start", default=DEFAULT_START, help=f"the model.pt to start from ({DEFAULT_START})")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    parser.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
+    args = parser.parse_args(argv)
+    if not Path(args.start).exists():
+        parser.error(f"--start {args.start}: no such model.pt")
+    try:
+        cfg = finetune_config(args.start, args.set)
+    except ValueError as exc:
+        parser.error(str(exc))
+    train(cfg, resume=args.resume)
+
+
+if __name__ == "__main__":
+    main()
