@@ -137,7 +137,8 @@ def main(argv: list[str] | None = None) -> None:
         for what, key in (("packer main", ("pack", "main_rss_anon_mib")), ("packer worker", ("pack", "worker_rss_anon_mib")),
                           ("trainer", ("train", "main_rss_anon_mib")), ("loader worker", ("train", "worker_rss_anon_mib"))):
             x, y = a[key[0]][key[1]], b[key[0]][key[1]]
-            print(f"{what}: {y / x - 1:+.1%} from {a['scenes']} to {b['scenes']} scenes")
+            if x and y:  # a reused pack starts no packing workers
+                print(f"{what}: {y / x - 1:+.1%} from {a['scenes']} to {b['scenes']} scenes")
 
 
 if __name__ == "__main__":

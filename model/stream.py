@@ -116,6 +116,10 @@ class _Draws:
 
 
 def loader(stream: ShardStream, workers: int, pin_memory: bool) -> DataLoader:
-    """Batches from ``workers`` processes (0: drawn in this process), two in flight each."""
+    """Batches from ``workers`` processes (0: drawn in this process), two in flight each.
+    The workers are spawned, not forked: a forked worker would keep the trainer's memory at
+    the fork (its source's index of every sample among it) and grow with the dataset; a
+    spawned one holds only its part's draw weights and the batches it makes."""
     return DataLoader(stream, batch_size=None, num_workers=workers, pin_memory=pin_memory,
-                      prefetch_factor=2 if workers else None, persistent_workers=False)
+                      prefetch_factor=2 if workers else None, persistent_workers=False,
+                      multiprocessing_context="spawn" if workers else None)

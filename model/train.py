@@ -277,6 +277,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         log(f"data: {describe(cfg.data)}")
         trainset.pack(cfg, text, log)
         export_samples.write(run, source, val_samples, cfg.model.input_size, log)
+    del source  # the reader's index of every sample: the pack is what training reads
     if distributed:
         dist.barrier()
     folder = Path(cfg.cache_dir) / name
