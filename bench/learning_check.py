@@ -8,7 +8,7 @@ and seed, then scored on the synthetic test splits over 4 noise seeds (``model.c
 Each stage is skipped when its output exists, so an interrupted check goes on where it
 stopped (training resumes from its checkpoint). Everything goes under ``--runs``
 (``runs/learning-check``): the copy, both runs, their logs and ``compare.txt``. A training
-run of 1,200 steps takes about 10 minutes on 2 idle AVX2 cores (2.1 steps a second,
+run of 1,200 steps takes about 10 minutes on 2 idle AVX2 cores (2.1–2.6 steps a second,
 bench/shards_scale.py) and took 29 and 35 minutes here beside other jobs; run it on an
 otherwise idle machine.
 """

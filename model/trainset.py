@@ -25,6 +25,7 @@ pack's, or whose files are not the size its meta.json says, is refused, never re
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import os
@@ -124,6 +125,17 @@ def _finish_shard(tmp: Path, final: Path, distinct: list[str], text_features, me
     os.replace(tmp, final)
 
 
+def _give_back_freed_memory() -> None:
+    """Return the heap freed since the last shard to the system (glibc's malloc_trim): the
+    text encoder's buffers for each shard's prompts are freed but kept by the allocator, and
+    the packer's anonymous memory grew ~4 MB a shard without this (flat with it, measured
+    over 45 shards). Elsewhere than glibc there is nothing to call."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _checked_meta(shard: Path, identity: dict[str, Any]) -> dict[str, Any]:
     """A finished shard's meta.json, after checking that it belongs to this pack and that
     its files are whole; else a ShardError that says what to do."""
@@ -190,6 +202,7 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
                     meta = {"identity": identity, "shard": k, "start": start, "stop": stop, "samples": stop - start,
                             "grasps": grasps, "parts": parts}
                     _finish_shard(folder / (_shard_name(k) + ".tmp"), folder / _shard_name(k), distinct, text_features, meta)
+                    _give_back_freed_memory()
                     shards[k] = meta
                     bar.update(stop - start)
         finally:
