@@ -19,6 +19,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from model.train import read_record
+
 PY = sys.executable
 # name: (run folder, keys beside model.finetune's RECIPE)
 ARMS = {
@@ -84,10 +86,7 @@ def main(argv: list[str] | None = None) -> None:
         if not (run / "model.pt").exists():
             keys = data + extra + [f"run_dir={run}", f"threads={args.threads}"] + ([f"max_steps={args.steps}"] if args.steps else [])
             _run([PY, "-m", "model.finetune", "--start", str(args.start), *_sets(keys), "--resume"], runs / f"{run.name}.log")
-        record = json.loads(subprocess.run([PY, "-c", "import json, sys; from model.train import read_record; "
-                                            "r = read_record(sys.argv[1]); print(json.dumps({k: r[k] for k in "
-                                            "('steps', 'train_minutes', 'hardware')}))", str(run / "model.pt")],
-                                           capture_output=True, text=True, check=True).stdout)
+        record = read_record(run / "model.pt")
         table[arm] = scores(run / "model.pt", data, run / "scores") | {"steps": record["steps"],
                                                                        "minutes": record["train_minutes"]}
     lines = [f"| model | {args.kind} (test, {args.test}) | test_seen | test_unseen | H | steps | minutes |",
