@@ -24,7 +24,6 @@ Label rows are ``[quality, x, y, w, h, theta]`` with theta in degrees clockwise 
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import os
 import warnings
@@ -92,15 +91,12 @@ ALL = "all"  # every annotated key that is in no test list (``data.train=all``)
 def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> dict[str, int]:
     """Key -> position of one split's list: the shipped list, or with ``splits_dir`` a list
     of one's own (``<split>.txt``, else the shipped file's name, one key a line). Readers keep
-    this order, so a list written in a generator's index order is read back in it."""
-    return dict(_split_order(_check_version(version), split, str(splits_dir) if splits_dir else None))
-
-
-@functools.lru_cache(maxsize=None)
-def _split_order(version: str, split: str, splits_dir: str | None) -> tuple[tuple[str, int], ...]:
-    names = _SPLITS[version]
+    this order, so a list written in a generator's index order is read back in it. Read
+    each time, not cached: the full train list is a million keys (~0.3 GB as a dict), which
+    a reader needs only while it builds its index."""
+    names = _SPLITS[_check_version(version)]
     filename, want_test = names.get(split, (f"{split}.txt", None))
-    if splits_dir is not None:
+    if splits_dir:
         own = Path(splits_dir) / f"{split}.txt"
         path = own if own.exists() else Path(splits_dir) / filename
         if not path.exists():
@@ -117,7 +113,7 @@ def _split_order(version: str, split: str, splits_dir: str | None) -> tuple[tupl
         k = line.strip()
         if k and k not in order and (want_test is None or v1_is_test_key(k) == want_test):
             order[k] = len(order)
-    return tuple(order.items())
+    return order
 
 
 def load_split_keys(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> frozenset[str]:
@@ -244,6 +240,52 @@ class _Item:
     mask: str | None
 
 
+class _Index:
+    """The samples of a split as three arrays: each label file's stem, its image's suffix
+    (into IMAGE_SUFFIXES) and whether it has a mask; an ``_Item`` with its paths is rebuilt
+    on access. ~100 bytes a sample, where a list of ``_Item``s took ~2 KB (six path strings
+    and an object): at a million samples 0.1 GB, not 2. Arrays also stay shared with the
+    packer's forked workers, where Python objects are copied page by page as their reference
+    counts are written."""
+
+    def __init__(self, version: str, folders: dict[str, Path | None], image_dir: Path,
+                 stems: Sequence[str], suffixes: Sequence[int], masked: Sequence[bool]) -> None:
+        self.version, self.image_dir = version, image_dir
+        self.label_dir, self.text_dir, self.mask_dir = folders["labels"], folders["text"], folders["masks"]
+        self.stems = np.array([s.encode() for s in stems], dtype=bytes)  # fixed width: the longest stem
+        self.suffixes = np.asarray(suffixes, np.uint8)
+        self.masked = np.asarray(masked, bool)
+
+    def __len__(self) -> int:
+        return len(self.stems)
+
+    def __getitem__(self, i: int) -> _Item:
+        stem = self.stems[i].decode()
+        image_id, object_id, part = _parse_stem(stem, self.version)
+        text = (image_id if self.version == V1 else stem) + ".pkl"
+        return _Item(
+            key=f"{image_id}_{object_id}",
+            image_id=image_id,
+            object_id=object_id,
+            part=part,
+            label=str(self.label_dir / f"{stem}.pt"),
+            image=str(self.image_dir / (image_id + IMAGE_SUFFIXES[self.suffixes[i]])),
+            text=str(self.text_dir / text),
+            mask=str(self.mask_dir / f"{stem}.npy") if self.masked[i] else None,
+        )
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def keys(self) -> list[str]:
+        """Each sample's split key, without building its paths."""
+        out = []
+        for stem in self.stems:
+            image_id, object_id, _ = _parse_stem(stem.decode(), self.version)
+            out.append(f"{image_id}_{object_id}")
+        return out
+
+
 # --------------------------------------------------------------------------- dataset
 
 
@@ -337,7 +379,7 @@ class GraspAnythingDataset(Reader):
     def _index(
         self, layout: _Layout, folders: dict[str, Path | None], order: dict[str, int] | None,
         excluded: frozenset[str], on_missing: str,
-    ) -> list[_Item]:
+    ) -> _Index:
         label_dir, text_dir, mask_dir = folders["labels"], folders["text"], folders["masks"]
         # One listing per folder; membership tests on sets replace per-file stat calls.
         label_names = sorted(n for n in _listdir(label_dir) if n.endswith(".pt"))
@@ -345,7 +387,10 @@ class GraspAnythingDataset(Reader):
         texts = set(_listdir(text_dir))
         masks = set(_listdir(mask_dir)) if mask_dir else set()
 
-        items: list[_Item] = []
+        stems: list[str] = []
+        suffixes: list[int] = []
+        masked: list[bool] = []
+        positions: list[int] = []  # each kept stem's place in the split list
         text_kind = "prompt" if layout.version == V1 else "instruction"
         missing: dict[str, list[str]] = {"image": [], text_kind: []}
         n_lacking = 0  # label files lacking a needed file (one lacking both counts once)
@@ -358,32 +403,23 @@ class GraspAnythingDataset(Reader):
             key = f"{image_id}_{object_id}"
             if (key not in order) if order is not None else (key in excluded):
                 continue
-            image = _first([image_id + s for s in IMAGE_SUFFIXES], images)
+            suffix = next((k for k, s in enumerate(IMAGE_SUFFIXES) if image_id + s in images), None)
             text = (image_id if layout.version == V1 else stem) + ".pkl"
-            if image is None:
+            if suffix is None:
                 missing["image"].append(str(self.root / "image" / f"{image_id}.jpg"))
             if text not in texts:
                 missing[text_kind].append(str(text_dir / text))
-            if image is None or text not in texts:
+            if suffix is None or text not in texts:
                 n_lacking += 1
                 continue
+            stems.append(stem)
+            suffixes.append(suffix)
             # a Grasp-Anything++ part mask matches its full stem only: the base release's
             # ``<hash>_<obj>.npy`` beside it is the whole object's
-            mask = _first([f"{stem}.npy"], masks)
-            items.append(
-                _Item(
-                    key=key,
-                    image_id=image_id,
-                    object_id=object_id,
-                    part=part,
-                    label=str(label_dir / name),
-                    image=str(self.root / "image" / image),
-                    text=str(text_dir / text),
-                    mask=str(mask_dir / mask) if mask else None,
-                )
-            )
+            masked.append(f"{stem}.npy" in masks)
+            positions.append(order[key] if order is not None else 0)
 
-        selected = len(items) + n_lacking
+        selected = len(stems) + n_lacking
         if selected == 0:
             examples = ", ".join(label_names[:MAX_LISTED]) or "none"
             raise DatasetLayoutError(
@@ -405,13 +441,18 @@ class GraspAnythingDataset(Reader):
                 raise DatasetLayoutError(message + "; pass on_missing='skip' to skip them")
             self.left_out = {f"no {kind} file": len(paths) for kind, paths in missing.items() if paths}
             warnings.warn(message + "; skipping them", stacklevel=3)
-            if not items:
+            if not stems:
                 raise DatasetLayoutError(message + "; no sample is left")
-        if order is not None:  # the split list's order (stable: parts of one key by name)
-            items.sort(key=lambda it: order[it.key])
-        return items
+        # the split list's order (stable: parts of one key by name, as listed)
+        by_order = np.argsort(np.asarray(positions, np.int64), kind="stable")
+        return _Index(layout.version, folders, self.root / "image", [stems[i] for i in by_order],
+                      [suffixes[i] for i in by_order], [masked[i] for i in by_order])
 
     # -- access
+
+    @property
+    def keys(self) -> list[str]:
+        return self._items.keys()
 
     def _sample(self, item: _Item) -> Sample:
         # Keys (Reader.keys): the split key of each sample, in index order (repeated for v2 parts).

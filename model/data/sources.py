@@ -25,6 +25,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+import numpy as np
+
 from .common import DEFAULT_PROMPT
 from .sample import Sample
 
@@ -129,18 +131,22 @@ def open_split(data: DataConfig, split: str):
 
 
 class Subset:
-    """Some samples of a reader, by index, with their keys."""
+    """Some samples of a reader, by index (an array: a million Python ints would be 28 MB,
+    copied into every forked packer worker as their reference counts are written)."""
 
     def __init__(self, reader, indices: Sequence[int]) -> None:
-        self.reader, self.indices = reader, list(indices)
-        keys = reader.keys
-        self.keys = [keys[i] for i in self.indices]
+        self.reader, self.indices = reader, np.asarray(indices, np.int64)
+
+    @property
+    def keys(self) -> list[str]:
+        keys = self.reader.keys
+        return [keys[i] for i in self.indices]
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def __getitem__(self, i: int) -> Sample:
-        return self.reader[self.indices[i]]
+        return self.reader[int(self.indices[i])]
 
 
 def validation_keys(keys: Sequence[str]) -> set[str]:

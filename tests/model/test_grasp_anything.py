@@ -391,6 +391,44 @@ def test_own_split_lists_keep_their_order_and_all_leaves_out_the_test_lists(tmp_
         GraspAnythingDataset(images, "val", annotations_root=ann, version="grasp-anything++", splits_dir=lists)
 
 
+def test_the_index_of_a_large_split_holds_about_a_hundred_bytes_a_sample(tmp_path):
+    """At a million samples the reader's index must not hold a dataset's worth of Python
+    objects (a list of path records took ~2 KB a sample, 2 GB at 1M, copied into every
+    forked packer worker): what the reader keeps once built is measured with tracemalloc.
+    The files need only exist for the index (they are read when a sample is)."""
+    import tracemalloc
+
+    images, ann, lists, n = tmp_path / "images", tmp_path / "ann", tmp_path / "splits", 3000
+    for folder in (images / "image", ann / "grasp_label_positive", ann / "grasp_instructions", ann / "part_mask"):
+        folder.mkdir(parents=True)
+    keys = [f"{hashlib.sha256(str(i).encode()).hexdigest()}_{i % 3}" for i in range(n)]
+    for i, key in enumerate(keys):
+        (images / "image" / f"{key.split('_')[0]}.jpg").touch()
+        stem = f"{key}_{i % 2}"
+        (ann / "grasp_label_positive" / f"{stem}.pt").touch()
+        (ann / "grasp_instructions" / f"{stem}.pkl").touch()
+        if i % 5 == 0:
+            (ann / "part_mask" / f"{stem}.npy").touch()
+    lists.mkdir()
+    (lists / "train.txt").write_text("\n".join(reversed(keys)) + "\n")
+    (lists / "test_seen.txt").write_text("")
+    (lists / "test_unseen.txt").write_text("")
+    tracemalloc.start()
+    try:
+        before = tracemalloc.take_snapshot()
+        ds = GraspAnythingDataset(images, "train", annotations_root=ann, version="grasp-anything++", splits_dir=lists)
+        kept = sum(d.size_diff for d in tracemalloc.take_snapshot().compare_to(before, "filename"))
+    finally:
+        tracemalloc.stop()
+    assert len(ds) == n and ds.keys == list(reversed(keys))
+    assert kept / n < 200, f"the reader keeps {kept / n:.0f} bytes a sample"
+    last = ds._items[n - 1]  # the first key of the listing: its paths rebuilt from the index
+    assert (last.key, last.part) == (keys[0], "0")
+    assert last.label == str(ann / "grasp_label_positive" / f"{keys[0]}_0.pt")
+    assert last.image == str(images / "image" / f"{keys[0].split('_')[0]}.jpg")
+    assert last.mask == str(ann / "part_mask" / f"{keys[0]}_0.npy") and ds._items[n - 2].mask is None
+
+
 # --------------------------------------------------------------------------- errors
 
 
