@@ -1,13 +1,14 @@
 """Does fine-tuning teach the model a new kind, and does it keep the old ones? The default
-model fine-tuned (``model.finetune``) on 300 scenes of scissors, a kind it never saw, in
-the folder format, with the recipe and a shorter, gentler one; each scored, one draw (seed 0)
-at 3 steps, on 300 held-out scissors scenes and on the fixed synthetic test splits.
+model fine-tuned (``model.finetune``, its recipe) on 300 scenes of scissors, a kind it never
+saw, in the folder format; the start, the fine-tune's stage 1 alone and the whole recipe
+(stage 1, then the refit) each scored, one draw (seed 0) at 3 steps, on 300 held-out
+scissors scenes and on the fixed synthetic test splits.
 
-    .venv/bin/python -m bench.finetune_check                 # ~50 min on 2 idle cores
-    .venv/bin/python -m bench.finetune_check --steps 100 --train 60 --test 60   # a quick look
+    .venv/bin/python -m bench.finetune_check                 # ~35 min on 2 idle cores
+    .venv/bin/python -m bench.finetune_check --steps 100 --refit-steps 100 --train 60 --test 60   # a quick look
 
 Each stage is skipped when its output exists, so an interrupted check goes on where it
-stopped (a fine-tune resumes from its checkpoint). Everything goes under ``--runs``
+stopped (the fine-tune resumes from its checkpoints). Everything goes under ``--runs``
 (runs/finetune); the table is printed and written to ``--runs``/table.md.
 """
 
@@ -22,11 +23,6 @@ from pathlib import Path
 from model.train import read_record
 
 PY = sys.executable
-# name: (run folder, keys beside model.finetune's RECIPE)
-ARMS = {
-    "recipe": ("recipe", []),
-    "600 steps, lr 2e-4": ("short", ["max_steps=600", "lr=2e-4"]),
-}
 
 
 def _run(args: list[str], log: Path) -> None:  # appends the command's output to ``log``
@@ -67,7 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--train", type=int, default=300, help="training scenes of the new kind")
     parser.add_argument("--val", type=int, default=100, help="its validation scenes (the time points are tuned on them)")
     parser.add_argument("--test", type=int, default=300, help="its held-out test scenes")
-    parser.add_argument("--steps", type=int, default=0, help="fine-tuning steps of every arm (0: each arm's own)")
+    parser.add_argument("--steps", type=int, default=0, help="stage 1's steps (0: the recipe's)")
+    parser.add_argument("--refit-steps", type=int, default=None, help="stage 2's steps (model.finetune's default)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads a run (0: torch's default)")
     parser.add_argument("--runs", type=Path, default=Path("runs/finetune"))
     args = parser.parse_args(argv)
@@ -80,15 +77,18 @@ def main(argv: list[str] | None = None) -> None:
         _run([PY, "-m", "model.data.synthetic.copy", "--layout", "folder", "--out", str(photos), "--kinds", args.kind,
               "--train", str(args.train), "--val", str(args.val), "--test", str(args.test)], runs / "copy.log")
     data = ["data.source=folder", f"data.root={photos}", f"data.splits_dir={photos / 'splits'}", "data.val_split=val"]
-    table = {"before (the start)": scores(args.start, data, runs / "before") | {"steps": 0, "minutes": 0.0}}
-    for arm, (folder, extra) in ARMS.items():
-        run = runs / folder
-        if not (run / "model.pt").exists():
-            keys = data + extra + [f"run_dir={run}", f"threads={args.threads}"] + ([f"max_steps={args.steps}"] if args.steps else [])
-            _run([PY, "-m", "model.finetune", "--start", str(args.start), *_sets(keys), "--resume"], runs / f"{run.name}.log")
-        record = read_record(run / "model.pt")
-        table[arm] = scores(run / "model.pt", data, run / "scores") | {"steps": record["steps"],
-                                                                       "minutes": record["train_minutes"]}
+    table = {"before (the start)": scores(args.start, data, runs / "before") | {"steps": "—", "minutes": 0.0}}
+    run = runs / "recipe"
+    if not (run / "model.pt").exists():
+        keys = data + [f"run_dir={run}", f"threads={args.threads}"] + ([f"max_steps={args.steps}"] if args.steps else [])
+        refit = ["--refit-steps", str(args.refit_steps)] if args.refit_steps is not None else []
+        _run([PY, "-m", "model.finetune", "--start", str(args.start), *_sets(keys), *refit, "--resume"], runs / "recipe.log")
+    first = read_record(run / "stage1" / "model.pt")
+    table["stage 1 alone"] = scores(run / "stage1" / "model.pt", data, run / "stage1" / "scores") | {
+        "steps": str(first["steps"]), "minutes": first["train_minutes"]}
+    record = read_record(run / "model.pt")
+    table["the recipe: stage 1, then the refit"] = scores(run / "model.pt", data, run / "scores") | {
+        "steps": f"{first['steps']} + {record['refit']['steps']}", "minutes": first["train_minutes"] + record["refit"]["minutes"]}
     lines = [f"| model | {args.kind} (test, {args.test}) | test_seen | test_unseen | H | steps | minutes |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {name} | {r['new kind']:.3f} | {r['test_seen']:.3f} | {r['test_unseen']:.3f} | {r['H']:.3f} | "

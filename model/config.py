@@ -132,6 +132,9 @@ class RefitConfig:
     min_lr: float = 1e-5
     warmup_steps: int = 200
     grasp_draw: str = "selective"  # see TrainConfig.grasp_draw
+    # a checkpoint that replayed synthetic scenes (a fine-tune, TrainConfig.replay) refits on
+    # them too, in the same share of each batch: the conditions of at most this many of them
+    replay_rows: int = 8000
     eval_every_steps: int = 5000
     checkpoint_every_minutes: float = 5.0
     log_every: int = 100

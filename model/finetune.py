@@ -4,11 +4,16 @@ what it knew of the synthetic kinds by replaying them.
 
     python -m model.finetune --set data.source=folder --set data.root=photos --set run_dir=runs/mine
     python -m model.finetune --start runs/other/model.pt --set ... --set max_steps=1200   # any key of model.train
-    python -m model.finetune --set ... --resume                                          # go on from run_dir's checkpoint
+    python -m model.finetune --set ... --resume                                          # go on where it stopped
 
-The run's configuration is the start model's own (its architecture, schedule and losses,
-from the ``train_config`` its model.pt records), then ``RECIPE``, then your ``--set`` keys.
-docs/real-data.md, "Fine-tuning", gives what the recipe was measured to do.
+Two stages, as the default model was trained (docs/model.md): stage 1 (``model.train``,
+into ``run_dir/stage1``) with the start model's own configuration (its architecture,
+schedule and losses, from the ``train_config`` its model.pt records), then ``RECIPE``, then
+your ``--set`` keys; stage 2 (``model.refit``, into ``run_dir``: its ``model.pt`` is the
+result) refits the heads for ``--refit-steps`` on the frozen conditions of your scenes and
+of the replayed ones, in the same shares. Both tune their time points on your validation
+scenes and the replayed ones. docs/real-data.md, "Fine-tuning", gives what the recipe was
+measured to do.
 """
 
 from __future__ import annotations
@@ -17,9 +22,10 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from .config import TrainConfig, apply_overrides
+from .config import RefitConfig, TrainConfig, apply_overrides
 from .data.sources import SYNTHETIC
-from .train import read_record, train
+from .refit import refit
+from .train import WEIGHTS, read_record, train
 
 DEFAULT_START = "models/default/model.pt"
 # The recipe, measured on 300 scenes of a kind the default model never saw
@@ -35,6 +41,10 @@ RECIPE = {
     "eval_every_minutes": 1000.0,  # the time points are tuned at the end
     "snapshot_minutes": (),
 }
+# Stage 2: the heads learn to send noise to the new kind's grasps from the largest t, as the
+# start's own refit taught them for the old kinds (without it the new kind needs small time
+# points that the old kinds do badly with: docs/real-data.md)
+REFIT_STEPS = 3000
 
 
 def finetune_config(start: str | Path, overrides: list[str]) -> TrainConfig:
@@ -48,11 +58,27 @@ def finetune_config(start: str | Path, overrides: list[str]) -> TrainConfig:
     return cfg.checked()
 
 
+def finetune(cfg: TrainConfig, refit_steps: int = REFIT_STEPS, resume: bool = False) -> Path:
+    """Stage 1 into ``run_dir/stage1``, then the refit into ``run_dir`` (or, with
+    ``refit_steps=0``, stage 1 alone into ``run_dir``): the path of the final model.pt."""
+    if not refit_steps:
+        return train(cfg, resume=resume)
+    run = Path(cfg.run_dir)
+    stage1 = replace(cfg, run_dir=str(run / "stage1"))
+    first = run / "stage1" / WEIGHTS
+    if not (resume and first.exists()):
+        first = train(stage1, resume=resume)
+    return refit(RefitConfig(checkpoint=str(first), run_dir=str(run), max_steps=refit_steps, threads=cfg.threads,
+                             seed=cfg.seed).checked(), resume=resume)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Fine-tune a trained model.pt on your own data (model.finetune's RECIPE).")
     parser.add_argument("--start", default=DEFAULT_START, help=f"the model.pt to start from ({DEFAULT_START})")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
-    parser.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
+    parser.add_argument("--refit-steps", type=int, default=REFIT_STEPS,
+                        help=f"stage 2's steps ({REFIT_STEPS}; 0: stage 1 alone, into run_dir)")
+    parser.add_argument("--resume", action="store_true", help="go on from the run's checkpoints")
     args = parser.parse_args(argv)
     if not Path(args.start).exists():
         parser.error(f"--start {args.start}: no such model.pt")
@@ -60,7 +86,9 @@ def main(argv: list[str] | None = None) -> None:
         cfg = finetune_config(args.start, args.set)
     except ValueError as exc:
         parser.error(str(exc))
-    train(cfg, resume=args.resume)
+    if args.refit_steps < 0:
+        parser.error(f"--refit-steps must be 0 or more, got {args.refit_steps}")
+    finetune(cfg, args.refit_steps, resume=args.resume)
 
 
 if __name__ == "__main__":

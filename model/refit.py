@@ -46,6 +46,7 @@ from .text import TextFeatures
 from .train import CHECKPOINT, WEIGHTS, ema_update, head_options, load_weights, lr_at, save_weights, tune_time_points, validate
 
 CONDITIONS = "conditions.npz"
+REPLAY_CONDITIONS = "replay_conditions.npz"
 
 
 @torch.inference_mode()
@@ -66,10 +67,9 @@ def frozen_conditions(model: LLGD, data: trainset.Shards, rows: np.ndarray, inpu
     return np.concatenate(ys), np.concatenate(uniform)
 
 
-def load_conditions(run: Path, digest: str, model: LLGD, data: trainset.Shards, rows: np.ndarray, input_size: int, log=print):
-    """The frozen conditions, from ``run_dir/conditions.npz`` when it was made from this
-    checkpoint, else computed (16 minutes for 143,926 samples on 2 cores) and kept."""
-    path = run / CONDITIONS
+def load_conditions(path: Path, digest: str, model: LLGD, data: trainset.Shards, rows: np.ndarray, input_size: int, log=print):
+    """The frozen conditions, from ``path`` (in the run folder) when it was made from this
+    checkpoint, else computed (16 minutes for 143,926 samples on 2 cores) and kept there."""
     if path.exists():
         saved = np.load(path)
         if str(saved["digest"]) == digest and np.array_equal(saved["rows"], rows):
@@ -77,10 +77,21 @@ def load_conditions(run: Path, digest: str, model: LLGD, data: trainset.Shards, 
             return saved["y"], saved["uniform"]
         log(f"conditions: {path} was made from another checkpoint; computing them again")
     y, uniform = frozen_conditions(model, data, rows, input_size, log=log)
-    tmp = run / (CONDITIONS + ".tmp.npz")
+    tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, y=y, uniform=uniform, rows=rows, digest=np.array(digest))
     os.replace(tmp, path)
     return y, uniform
+
+
+def frozen_set(run: Path, file: str, digest: str, model: LLGD, cfg: TrainConfig, name: str, source, limit: int | None,
+               text: TextFeatures, log=print):
+    """(conditions, mean_is_grasp, draw weights, grasps) of the present rows of one pack
+    (the first ``limit`` of them, or all), packed again where this machine lacks it."""
+    data = trainset.Shards(trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text,
+                                          log, cfg.shard_samples))
+    rows = np.flatnonzero(data.column("present") & (data.column("counts") > 0))[:limit]
+    y, uniform = load_conditions(run / file, digest, model, data, rows, cfg.model.input_size, log)
+    return y, uniform, data.draw_weights(rows, cfg.part_balance), data.grasps(rows)
 
 
 def heads(model: LLGD) -> nn.ModuleList:
@@ -104,16 +115,17 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     # the stage-1 run's packed set of its own source (packed again if this machine lacks it),
     # and its validation samples: the time points are tuned on the same source
     name, source, validation = trainset.training_source(cfg)
-    data = trainset.Shards(trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text,
-                                          log, cfg.shard_samples))
-    rows = np.flatnonzero(data.column("present") & (data.column("counts") > 0))
-    y_all, uniform_all = load_conditions(run, digest, model, data, rows, cfg.model.input_size, log)
-    log(f"refit: {len(rows)} frozen conditions of {rcfg.checkpoint} ({record.get('steps', '?')} steps), "
-        f"objective {model.objective}, grasp_draw {rcfg.grasp_draw}; the mean is a grasp for {uniform_all.mean():.1%}")
-    draw_p = data.draw_weights(rows, cfg.part_balance)
-    draw_p /= draw_p.sum()
-    y_all, uniform_all = torch.from_numpy(y_all), torch.from_numpy(uniform_all)
-    grasps_all = data.grasps(rows)  # every grasp of each row, padded a batch at a time
+    sets = [frozen_set(run, CONDITIONS, digest, model, cfg, name, source, None, text, log)]
+    if cfg.replay:  # a fine-tune's replayed synthetic scenes, in its share: the heads keep the old kinds too
+        sets.append(frozen_set(run, REPLAY_CONDITIONS, digest, model, cfg, *trainset.replay_source(cfg),
+                               rcfg.replay_rows, text, log))
+    shares = [1.0 - cfg.replay, cfg.replay] if cfg.replay else [1.0]
+    y_all = torch.from_numpy(np.concatenate([y for y, _, _, _ in sets]))
+    uniform_all = torch.from_numpy(np.concatenate([u for _, u, _, _ in sets]))
+    draw_p = np.concatenate([share * p / p.sum() for share, (_, _, p, _) in zip(shares, sets)])
+    grasps_all = [g for _, _, _, grasps in sets for g in grasps]  # every grasp of each row, padded a batch at a time
+    log(f"refit: {len(y_all)} frozen conditions of {rcfg.checkpoint} ({record.get('steps', '?')} steps), "
+        f"objective {model.objective}, grasp_draw {rcfg.grasp_draw}; the mean is a grasp for {uniform_all.float().mean():.1%}")
     val_samples = list(validation())
     export_samples.write(run, source, val_samples, cfg.model.input_size, log)
 
@@ -151,7 +163,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     while step < rcfg.max_steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(rcfg, step, step / rcfg.max_steps)
-        idx = rng.choice(len(rows), rcfg.batch_size, p=draw_p)
+        idx = rng.choice(len(y_all), rcfg.batch_size, p=draw_p)
         grasps, masks = map(torch.from_numpy, pad_grasps([grasps_all[i] for i in idx]))
         idx = torch.from_numpy(idx)
         losses = head_losses(model, target, y_all[idx], grasps, masks, boundaries,

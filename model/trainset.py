@@ -399,7 +399,10 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     The synthetic source draws ``train_samples`` scenes of ``train_seed`` and validates on
     ``val_samples`` of ``val_seed``; a source on disk trains on its training split less the
     validation keys (``model.data.sources.train_and_validation``), whose samples are kept
-    at the model's input size (``pipeline.at_input_size``)."""
+    at the model's input size (``pipeline.at_input_size``). A run that replays synthetic
+    scenes (``cfg.replay``, a fine-tune) validates on them too, in the same share (at most
+    ``val_samples``): its time points are tuned for what it must keep as well as for what
+    it learns."""
     data, size = cfg.data, cfg.model.input_size
     if data.source == sources.SYNTHETIC:
         name = folder_name("train", cfg.train_seed, cfg.train_samples, size)
@@ -409,8 +412,14 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     folders = {k: str(Path(v).resolve()) if v and k in ("root", "annotations_root", "splits_dir") else v
                for k, v in data.to_dict().items()}
     identity = json.dumps({"data": folders, "keys": train.keys}, sort_keys=True)
-    return (source_folder_name(data.source, identity, len(train), size), train,
-            lambda: (at_input_size(s, size) for s in val))
+    replayed = min(cfg.val_samples, round(len(val) * cfg.replay / (1 - cfg.replay)))
+
+    def validation():
+        yield from (at_input_size(s, size) for s in val)
+        if replayed:
+            yield from SyntheticDataset("train", replayed, seed=cfg.val_seed)
+
+    return source_folder_name(data.source, identity, len(train), size), train, validation
 
 
 if __name__ == "__main__":

@@ -16,9 +16,11 @@ import torch
 from core.sampler import check_time_points
 from core.schedule import NoiseSchedule
 from model.config import TrainConfig, apply_overrides
-from model.data.synthetic import SyntheticDataset
+from model import trainset
+from model.data.synthetic import DATASET_VERSION, SyntheticDataset
 from model.data.synthetic.copy import main as copy_main
-from model.finetune import RECIPE, finetune_config
+from model.finetune import RECIPE, finetune, finetune_config
+from model.refit import CONDITIONS, REPLAY_CONDITIONS
 from model.predict import Predictor
 from model.text import TextFeatures
 from bench.common import cpu_flags
@@ -221,16 +223,26 @@ def test_fine_tune_on_a_folder_of_a_new_kind_with_replay(trained, tmp_path):
     cfg = finetune_config(start, folder + [f"run_dir={tmp_path / 'run'}", "replay_samples=240", "max_steps=6",
                                            "log_every=1", "tune_steps=1", "warmup_steps=2"])
     assert cfg.model.to_dict() == load_weights(start)[2]["model_config"]  # the start's architecture
-    run = train(cfg).parent
-    config = json.loads((run / "config.json").read_text())
+    # validation: the 8 scissors scenes and as many replayed synthetic ones (replay 0.5)
+    validation = [s.meta["dataset"] for s in trainset.training_source(cfg)[2]()]
+    assert validation == ["folder"] * 8 + [DATASET_VERSION] * 8
+    final = finetune(cfg, refit_steps=5)
+    run, stage1 = final.parent, final.parent / "stage1"
+    config = json.loads((stage1 / "config.json").read_text())
     assert config["init_from"] == str(start) and config["data"]["source"] == "folder"
     assert {k: config[k] for k in ("replay", "lr", "ema_decay")} == {k: RECIPE[k] for k in ("replay", "lr", "ema_decay")}
-    rows = [r for r in _log(run) if r["kind"] == "train"]
+    rows = [r for r in _log(stage1) if r["kind"] == "train"]
     assert len(rows) == 6 and all(np.isfinite(r["loss"]) for r in rows)
-    tuned, _, record = load_weights(run / WEIGHTS)
-    assert record["steps"] == 6
+    first, _, first_record = load_weights(stage1 / WEIGHTS)
+    tuned, _, record = load_weights(final)
+    assert first_record["steps"] == 6 and record["steps"] == 6 and record["refit"]["steps"] == 5
     before = load_weights(start)[0].state_dict()
-    assert any(not torch.equal(v, before[k]) for k, v in tuned.state_dict().items())  # it trained
+    assert any(not torch.equal(v, before[k]) for k, v in first.state_dict().items())  # stage 1 trained
+    # the refit's conditions: the scissors scenes' and the replayed scenes', its heads moved
+    own, replayed = np.load(run / CONDITIONS), np.load(run / REPLAY_CONDITIONS)
+    assert len(own["rows"]) > 0 and len(replayed["rows"]) > 0
+    moved = [k for k, v in tuned.state_dict().items() if not torch.equal(v, first.state_dict()[k])]
+    assert moved and all(k.startswith(("score.", "consistency.")) for k in moved)
     with pytest.raises(ValueError, match="give the data to fine-tune on"):
         finetune_config(start, [])
     with pytest.raises(ValueError, match="replay"):
@@ -354,7 +366,7 @@ def test_refit_trains_the_heads_on_frozen_conditions(trained, tmp_path):
     """Stage 2 (model.refit): the encoder stays as it was, the heads move and their losses
     fall, the conditions are computed once and reused on resume, and the weights load."""
     from model.config import RefitConfig
-    from model.refit import CONDITIONS, refit
+    from model.refit import refit
 
     def config(steps: int) -> RefitConfig:
         return apply_overrides(RefitConfig(), [f"checkpoint={trained / WEIGHTS}", f"run_dir={tmp_path / 'refit'}",
