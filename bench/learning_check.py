@@ -2,15 +2,15 @@
 once through the synthetic source and once through a copy in a real layout, at one budget
 and seed, then scored on the synthetic test splits over 4 noise seeds (``model.compare``).
 
-    .venv/bin/python -m bench.learning_check                                # Grasp-Anything++, 40,000 scenes, 1,200 steps
+    .venv/bin/python -m bench.learning_check                                # Grasp-Anything++, 40,000 scenes, 2,400 steps
     .venv/bin/python -m bench.learning_check --layout folder --scenes 10000 --steps 400   # the shorter folder check
 
 Each stage is skipped when its output exists, so an interrupted check goes on where it
 stopped (training resumes from its checkpoint). Everything goes under ``--runs``
-(``runs/learning-check``): the copy, both runs, their logs and ``compare.txt``. A training
-run of 1,200 steps takes about 10 minutes on 2 idle AVX2 cores (2.1–2.6 steps a second,
-bench/shards_scale.py) and took 29 and 35 minutes here beside other jobs; run it on an
-otherwise idle machine.
+(``runs/learning-check``): the copy, both runs, their logs and ``compare-*.txt``. A training
+run of 2,400 steps took 46 and 49 minutes on 2 AVX2 cores (1.1–1.2 s a step alone); the
+whole check, from nothing, about 2 hours (docs/real-data.md, "Proof that the real
+path learns"). Run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--layout", choices=("grasp-anything++", "folder"), default="grasp-anything++")
     parser.add_argument("--scenes", type=int, default=40_000, help="training scenes (the synthetic train_samples)")
-    parser.add_argument("--steps", type=int, default=1200, help="training steps of each run")
+    parser.add_argument("--steps", type=int, default=2400, help="training steps of each run")
     parser.add_argument("--seeds", type=int, default=4, help="noise seeds of model.compare")
     parser.add_argument("--runs", type=Path, default=Path("runs/learning-check"))
     parser.add_argument("--threads", type=int, default=0, help="torch threads a run (0: torch's default)")
