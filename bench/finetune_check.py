@@ -4,7 +4,7 @@ saw, in the folder format; the start, the fine-tune's stage 1 alone and the whol
 (stage 1, then the refit) each scored, one draw (seed 0) at 3 steps, on 300 held-out
 scissors scenes and on the fixed synthetic test splits.
 
-    .venv/bin/python -m bench.finetune_check                 # ~35 min on 2 idle cores
+    .venv/bin/python -m bench.finetune_check                 # ~35 min on 2 idle cores (estimated)
     .venv/bin/python -m bench.finetune_check --steps 100 --refit-steps 100 --train 60 --test 60   # a quick look
 
 Each stage is skipped when its output exists, so an interrupted check goes on where it
