@@ -203,12 +203,30 @@ class TowerEncoder(nn.Module):
         self.proj = nn.Linear(self.tower.dim, cfg.dim)
         self.fine_channels = cfg.dim
         self.fine_stride = self.stride = self.tower.patch
+        # Checkpoints hold the trained layers only: the frozen ones are the folder's (a CLIP
+        # ViT-B/16 tower is 344 MB, three times in a training checkpoint), which a record
+        # names by their sha256 (``identity``, checked by model.train.load_weights).
+        self.frozen = {k for k, p in self.named_parameters() if k.startswith("tower.") and not p.requires_grad}
+        self.register_state_dict_post_hook(_drop_frozen)
+        self.register_load_state_dict_pre_hook(_keep_frozen)
 
     def forward(self, image):
         tokens = self.proj(self.tower(image * self.scale + self.shift))  # (B, N, d)
         b, n, d = tokens.shape
         grid = tokens.transpose(1, 2).reshape(b, d, self.tower.grid, self.tower.grid)
         return grid, grid, grid
+
+
+def _drop_frozen(module: TowerEncoder, state_dict, prefix: str, local_metadata) -> None:
+    for k in module.frozen:
+        state_dict.pop(prefix + k, None)
+
+
+def _keep_frozen(module: TowerEncoder, state_dict, prefix: str, *args) -> None:
+    # the frozen weights a checkpoint leaves out are those the module loaded from the folder
+    own = dict(module.named_parameters())
+    for k in module.frozen:
+        state_dict.setdefault(prefix + k, own[k].detach())
 
 
 def image_encoder(cfg: ModelConfig) -> nn.Module:

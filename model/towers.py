@@ -265,6 +265,13 @@ class ImageTower(nn.Module):
             )
         return hidden[:, self.n_special :]
 
+    @property
+    def identity(self) -> str:
+        """Kind, folder name and the weights' sha256: what a checkpoint records of the tower."""
+        if not hasattr(self, "_identity"):
+            self._identity = f"{self.kind}:{self.folder.resolve().name}@{weights_digest(self.folder)[:16]}"
+        return self._identity
+
     def describe(self) -> dict:
         return {
             "kind": self.kind,

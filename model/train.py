@@ -199,10 +199,18 @@ def save_weights(path: Path, ema: LLGD, cfg: TrainConfig, time_points: dict[int,
             "time_points": {str(k): v for k, v in time_points.items()},
             "state_dict": ema.state_dict(),
             "train_config": cfg.to_dict(),
+            # the frozen weights the state_dict leaves out are these folders' (TowerEncoder)
+            "towers": towers_of(ema),
             **extra,
         },
         path,
     )
+
+
+def towers_of(model: LLGD) -> dict[str, str]:
+    """The pretrained image tower a model reads, by its identity (kind, folder, sha256)."""
+    image = getattr(model.encoder.image, "tower", None)
+    return {"image": image.identity} if image is not None else {}
 
 
 def initialise_from(model: LLGD, path: str | Path) -> str:
@@ -234,6 +242,10 @@ def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[s
     # Weights saved before ``film`` was a field were trained without it.
     model_config = ModelConfig(**({"film": False} | record["model_config"]))
     model = LLGD(model_config, NoiseSchedule.from_dict(record["schedule"]), record["objective"])
+    for role, identity in record.get("towers", {}).items():
+        if towers_of(model)[role] != identity:
+            raise ValueError(f"{path} was trained with the {role} tower {identity}; {model_config.encoder} holds "
+                             f"{towers_of(model)[role]}: other weights under that folder")
     model.load_state_dict(record["state_dict"])
     return model.eval(), {int(k): v for k, v in record["time_points"].items()}, record
 
