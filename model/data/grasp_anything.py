@@ -262,15 +262,14 @@ class _Index:
     def __getitem__(self, i: int) -> _Item:
         stem = self.stems[i].decode()
         image_id, object_id, part = _parse_stem(stem, self.version)
-        text = (image_id if self.version == V1 else stem) + ".pkl"
         return _Item(
-            key=f"{image_id}_{object_id}",
+            key=_key(image_id, object_id),
             image_id=image_id,
             object_id=object_id,
             part=part,
             label=str(self.label_dir / f"{stem}.pt"),
             image=str(self.image_dir / (image_id + IMAGE_SUFFIXES[self.suffixes[i]])),
-            text=str(self.text_dir / text),
+            text=str(self.text_dir / _text_file(stem, image_id, self.version)),
             mask=str(self.mask_dir / f"{stem}.npy") if self.masked[i] else None,
         )
 
@@ -282,7 +281,7 @@ class _Index:
         out = []
         for stem in self.stems:
             image_id, object_id, _ = _parse_stem(stem.decode(), self.version)
-            out.append(f"{image_id}_{object_id}")
+            out.append(_key(image_id, object_id))
         return out
 
 
@@ -400,11 +399,11 @@ class GraspAnythingDataset(Reader):
             if parsed is None:
                 continue  # not <hash>_<obj>[_<part>]: cannot be in any split
             image_id, object_id, part = parsed
-            key = f"{image_id}_{object_id}"
+            key = _key(image_id, object_id)
             if (key not in order) if order is not None else (key in excluded):
                 continue
             suffix = next((k for k, s in enumerate(IMAGE_SUFFIXES) if image_id + s in images), None)
-            text = (image_id if layout.version == V1 else stem) + ".pkl"
+            text = _text_file(stem, image_id, layout.version)
             if suffix is None:
                 missing["image"].append(str(self.root / "image" / f"{image_id}.jpg"))
             if text not in texts:
@@ -488,6 +487,16 @@ def _parse_stem(stem: str, version: str) -> tuple[str, int, str | None] | None:
     if len(parts) != (2 if version == V1 else 3) or not parts[1].isdigit():
         return None
     return parts[0], int(parts[1]), (parts[2] if version == V2 else None)
+
+
+def _key(image_id: str, object_id: int) -> str:
+    """The split key of a label file: ``<hash>_<obj>`` (a v2 key's parts share it)."""
+    return f"{image_id}_{object_id}"
+
+
+def _text_file(stem: str, image_id: str, version: str) -> str:
+    """The prompt (v1: one a scene) or instruction (v2: one a label file) pickle's name."""
+    return (image_id if version == V1 else stem) + ".pkl"
 
 
 def _read_image(path: str) -> np.ndarray:
