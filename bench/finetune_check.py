@@ -4,8 +4,9 @@ saw, in the folder format; the start, the fine-tune's stage 1 alone and the whol
 (stage 1, then the refit) each scored, one draw (seed 0) at 3 steps, on 300 held-out
 scissors scenes and on the fixed synthetic test splits.
 
-    .venv/bin/python -m bench.finetune_check                 # ~35 min on 2 idle cores (estimated)
+    .venv/bin/python -m bench.finetune_check                 # ~35 min on 2 idle cores
     .venv/bin/python -m bench.finetune_check --steps 100 --refit-steps 100 --train 60 --test 60   # a quick look
+    .venv/bin/python -m bench.finetune_check --set replay=0.7 --runs runs/finetune-replay-0.7        # a variant
 
 Each stage is skipped when its output exists, so an interrupted check goes on where it
 stopped (the fine-tune resumes from its checkpoints). Everything goes under ``--runs``
@@ -21,6 +22,8 @@ import sys
 from pathlib import Path
 
 from model.train import read_record
+
+from .common import cpu_model
 
 PY = sys.executable
 
@@ -66,6 +69,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=0, help="stage 1's steps (0: the recipe's)")
     parser.add_argument("--refit-steps", type=int, default=None, help="stage 2's steps (model.finetune's default)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads a run (0: torch's default)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a key of model.train over the recipe's (a variant: give it its own --runs)")
     parser.add_argument("--runs", type=Path, default=Path("runs/finetune"))
     args = parser.parse_args(argv)
     runs = args.runs
@@ -80,7 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     table = {"before (the start)": scores(args.start, data, runs / "before") | {"steps": "—", "minutes": 0.0}}
     run = runs / "recipe"
     if not (run / "model.pt").exists():
-        keys = data + [f"run_dir={run}", f"threads={args.threads}"] + ([f"max_steps={args.steps}"] if args.steps else [])
+        keys = data + [f"run_dir={run}", f"threads={args.threads}"] + ([f"max_steps={args.steps}"] if args.steps else []) + args.set
         refit = ["--refit-steps", str(args.refit_steps)] if args.refit_steps is not None else []
         _run([PY, "-m", "model.finetune", "--start", str(args.start), *_sets(keys), *refit, "--resume"], runs / "recipe.log")
     first = read_record(run / "stage1" / "model.pt")
@@ -93,9 +98,7 @@ def main(argv: list[str] | None = None) -> None:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {name} | {r['new kind']:.3f} | {r['test_seen']:.3f} | {r['test_unseen']:.3f} | {r['H']:.3f} | "
               f"{r['steps']} | {r['minutes']:.1f} |" for name, r in table.items()]
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "unknown CPU")
-    lines.append(f"\n{cpu}, {record['hardware']}; one draw (seed 0) at 3 consistency steps")
+    lines.append(f"\n{cpu_model()}, {record['hardware']}; one draw (seed 0) at 3 consistency steps")
     (runs / "table.md").write_text("\n".join(lines) + "\n")
     (runs / "table.json").write_text(json.dumps(table, indent=1))
     print("\n".join(lines))

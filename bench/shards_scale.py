@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from .common import cpu_flags, cpu_model
 
 PY = sys.executable
 TRAIN_KEYS = ["max_minutes=100000", "eval_every_minutes=100000", "checkpoint_every_minutes=100000", "log_every=5",
@@ -124,7 +127,9 @@ def main(argv: list[str] | None = None) -> None:
                      "train": trained, "steps_per_s": round(step_rate(run, args.steps // 4), 3),
                      "reader_samples_per_s": round(read_rate(folder), 1)})
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"rows": rows, "steps": args.steps}, indent=1))
+    # the CPU decides the step rate (an AMX Xeon trains ~3x faster than an AVX2 EPYC: docs/model.md)
+    args.out.write_text(json.dumps({"rows": rows, "steps": args.steps, "cpu": cpu_model(), "flags": cpu_flags(),
+                                    "cores": len(os.sched_getaffinity(0))}, indent=1))
     print(f"{'scenes':>8} {'samples':>8} {'disk MiB':>9} {'pack/s':>7} {'pack main':>10} {'pack worker':>12} "
           f"{'steps/s':>8} {'train main':>11} {'loader':>7} {'read/s':>7}   (RssAnon peaks, MiB)")
     for r in rows:
