@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import os
 import warnings
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -88,12 +89,12 @@ def split_names(version: str) -> tuple[str, ...]:
 ALL = "all"  # every annotated key that is in no test list (``data.train=all``)
 
 
-def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> dict[str, int]:
+def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> "SplitOrder":
     """Key -> position of one split's list: the shipped list, or with ``splits_dir`` a list
     of one's own (``<split>.txt``, else the shipped file's name, one key a line). Readers keep
     this order, so a list written in a generator's index order is read back in it. Read
-    each time, not cached: the full train list is a million keys (~0.3 GB as a dict), which
-    a reader needs only while it builds its index."""
+    each time, not cached, and kept as arrays: the full train list is a million keys (~0.3 GB
+    as a dict, ~40 MB as arrays), which a reader needs only while it builds its index."""
     names = _SPLITS[_check_version(version)]
     filename, want_test = names.get(split, (f"{split}.txt", None))
     if splits_dir:
@@ -108,12 +109,9 @@ def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | N
             f"unknown split {split!r} for {version}; valid splits: {', '.join(names)}, {ALL} "
             "(or a list of your own in data.splits_dir)"
         )
-    order: dict[str, int] = {}
-    for line in path.read_text().splitlines():
-        k = line.strip()
-        if k and k not in order and (want_test is None or v1_is_test_key(k) == want_test):
-            order[k] = len(order)
-    return order
+    with open(path, encoding="utf-8") as f:
+        keys = (k for k in (line.strip() for line in f) if k and (want_test is None or v1_is_test_key(k) == want_test))
+        return SplitOrder(_bytes_array(keys))
 
 
 def load_split_keys(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> frozenset[str]:
@@ -207,13 +205,77 @@ _LAYOUTS = {
 }
 
 
-def _listdir(folder: Path) -> list[str]:
-    """Entry names of ``folder`` (one scandir), [] when it does not exist."""
+CHUNK = 1 << 13  # names made into an array at a time: what a listing holds as Python strings
+
+
+def _bytes_array(names) -> np.ndarray:
+    """Strings, in order, as one fixed-width bytes array (the longest's width; UTF-8). Built
+    a chunk at a time, so that a million names never live as a million Python strings:
+    ~70 bytes a name, where a list or set of them takes ~150."""
+    chunks, chunk = [], []
+    for name in names:
+        chunk.append(name.encode())
+        if len(chunk) == CHUNK:
+            chunks.append(np.array(chunk, dtype=bytes))
+            chunk = []
+    chunks.append(np.array(chunk, dtype=bytes) if chunk else np.zeros(0, "S1"))
+    return np.concatenate(chunks)
+
+
+def _hashes(names) -> np.ndarray:
+    """Each string's 64-bit BLAKE2b hash, in order (8 bytes a name): what membership needs
+    of a listing. Two of a million names share a hash with odds of about 1e-8."""
+    return np.fromiter((int.from_bytes(hashlib.blake2b(n.encode(), digest_size=8).digest(), "little") for n in names),
+                       np.uint64)
+
+
+class NameSet:
+    """A set of names as their sorted hashes: membership by binary search."""
+
+    def __init__(self, names) -> None:
+        self.hashes = np.unique(_hashes(names))
+
+    def __len__(self) -> int:
+        return len(self.hashes)
+
+    def index(self, name: str) -> int:
+        """Where ``name``'s hash is in the sorted hashes, or -1."""
+        h = _hashes([name])[0]
+        i = int(np.searchsorted(self.hashes, h))
+        return i if i < len(self.hashes) and self.hashes[i] == h else -1
+
+    def __contains__(self, name: str) -> bool:
+        return self.index(name) >= 0
+
+
+class SplitOrder(NameSet):
+    """A split list's keys (their hashes), each with its first place in the list, what a
+    reader sorts its samples by; iterated, the keys in the list's order."""
+
+    def __init__(self, keys: np.ndarray) -> None:
+        self.keys = keys  # bytes, in the list's order
+        self.hashes, first = np.unique(_hashes(k.decode() for k in keys), return_index=True)
+        self.first = first.astype(np.int64)
+
+    def __getitem__(self, key: str) -> int:
+        i = self.index(key)
+        if i < 0:
+            raise KeyError(key)
+        return int(self.first[i])
+
+    def __iter__(self):
+        return (self.keys[i].decode() for i in np.sort(self.first))
+
+
+def _names(folder: Path | None):
+    """Entry names of ``folder`` (one scandir, yielded as read); none when it does not exist."""
+    if folder is None:
+        return
     try:
         with os.scandir(folder) as it:
-            return [e.name for e in it]
+            yield from (e.name for e in it)
     except (FileNotFoundError, NotADirectoryError):
-        return []
+        return
 
 
 def _subdirs(folder: Path) -> set[str]:
@@ -249,10 +311,10 @@ class _Index:
     counts are written."""
 
     def __init__(self, version: str, folders: dict[str, Path | None], image_dir: Path,
-                 stems: Sequence[str], suffixes: Sequence[int], masked: Sequence[bool]) -> None:
+                 stems: np.ndarray, suffixes: np.ndarray, masked: np.ndarray) -> None:
         self.version, self.image_dir = version, image_dir
         self.label_dir, self.text_dir, self.mask_dir = folders["labels"], folders["text"], folders["masks"]
-        self.stems = np.array([s.encode() for s in stems], dtype=bytes)  # fixed width: the longest stem
+        self.stems = np.asarray(stems, dtype=bytes)  # fixed width: the longest stem
         self.suffixes = np.asarray(suffixes, np.uint8)
         self.masked = np.asarray(masked, bool)
 
@@ -380,21 +442,21 @@ class GraspAnythingDataset(Reader):
         excluded: frozenset[str], on_missing: str,
     ) -> _Index:
         label_dir, text_dir, mask_dir = folders["labels"], folders["text"], folders["masks"]
-        # One listing per folder; membership tests on sets replace per-file stat calls.
-        label_names = sorted(n for n in _listdir(label_dir) if n.endswith(".pt"))
-        images = set(_listdir(self.root / "image"))
-        texts = set(_listdir(text_dir))
-        masks = set(_listdir(mask_dir)) if mask_dir else set()
+        # One listing per folder; membership tests on sorted hashes replace per-file stat
+        # calls. Nothing here holds a Python object a sample: at a million samples the label
+        # stems are ~70 MB, the other listings and the split list 8 bytes a name each.
+        label_stems = np.sort(_bytes_array(n[:-3] for n in _names(label_dir) if n.endswith(".pt")))  # by name
+        images, texts, masks = NameSet(_names(self.root / "image")), NameSet(_names(text_dir)), NameSet(_names(mask_dir))
 
-        stems: list[str] = []
-        suffixes: list[int] = []
-        masked: list[bool] = []
-        positions: list[int] = []  # each kept stem's place in the split list
+        kept = array("q")  # each kept label file's row in label_stems
+        suffixes = array("B")
+        masked = array("B")
+        positions = array("q")  # each kept stem's place in the split list
         text_kind = "prompt" if layout.version == V1 else "instruction"
         missing: dict[str, list[str]] = {"image": [], text_kind: []}
         n_lacking = 0  # label files lacking a needed file (one lacking both counts once)
-        for name in label_names:
-            stem = name[:-3]
+        for row, stem in enumerate(label_stems):
+            stem = stem.decode()
             parsed = _parse_stem(stem, layout.version)
             if parsed is None:
                 continue  # not <hash>_<obj>[_<part>]: cannot be in any split
@@ -411,19 +473,19 @@ class GraspAnythingDataset(Reader):
             if suffix is None or text not in texts:
                 n_lacking += 1
                 continue
-            stems.append(stem)
+            kept.append(row)
             suffixes.append(suffix)
             # a Grasp-Anything++ part mask matches its full stem only: the base release's
             # ``<hash>_<obj>.npy`` beside it is the whole object's
             masked.append(f"{stem}.npy" in masks)
             positions.append(order[key] if order is not None else 0)
 
-        selected = len(stems) + n_lacking
+        selected = len(kept) + n_lacking
         if selected == 0:
-            examples = ", ".join(label_names[:MAX_LISTED]) or "none"
+            examples = ", ".join(f"{n.decode()}.pt" for n in label_stems[:MAX_LISTED]) or "none"
             raise DatasetLayoutError(
                 f"split {self.split!r} of {layout.version} ({len(order) if order is not None else 'all'} keys) selects none of "
-                f"the {len(label_names)} label files in {label_dir} (e.g. {examples}); "
+                f"the {len(label_stems)} label files in {label_dir} (e.g. {examples}); "
                 "check the split name, the version and that these are the dataset's files"
             )
         if n_lacking:
@@ -440,12 +502,12 @@ class GraspAnythingDataset(Reader):
                 raise DatasetLayoutError(message + "; pass on_missing='skip' to skip them")
             self.left_out = {f"no {kind} file": len(paths) for kind, paths in missing.items() if paths}
             warnings.warn(message + "; skipping them", stacklevel=3)
-            if not stems:
+            if not kept:
                 raise DatasetLayoutError(message + "; no sample is left")
         # the split list's order (stable: parts of one key by name, as listed)
-        by_order = np.argsort(np.asarray(positions, np.int64), kind="stable")
-        return _Index(layout.version, folders, self.root / "image", [stems[i] for i in by_order],
-                      [suffixes[i] for i in by_order], [masked[i] for i in by_order])
+        by_order = np.argsort(np.frombuffer(positions, np.int64), kind="stable")
+        return _Index(layout.version, folders, self.root / "image", label_stems[np.frombuffer(kept, np.int64)[by_order]],
+                      np.frombuffer(suffixes, np.uint8)[by_order], np.frombuffer(masked, np.uint8)[by_order].astype(bool))
 
     # -- access
 
