@@ -70,9 +70,12 @@ class TextEncoder(nn.Module):
 
 class TextFeatures:
     """Token features of prompts, computed once per distinct prompt (the encoder is frozen,
-    so a prompt's features never change) and kept as float16."""
+    so a prompt's features never change) and kept as float16. Prompts are encoded 64 at a
+    time: the packer's peak memory is its largest batch's activations, which at 256 a batch
+    (Grasp-Anything++'s instructions are long) rose and fell by ~100 MiB from shard to
+    shard, so that its peak over 45 shards stood 62 MiB above its peak over 5."""
 
-    def __init__(self, encoder: TextEncoder | None = None, tokenizer=None, batch_size: int = 256) -> None:
+    def __init__(self, encoder: TextEncoder | None = None, tokenizer=None, batch_size: int = 64) -> None:
         self.encoder = encoder or TextEncoder()
         self.tokenizer = tokenizer or load_tokenizer()
         self.batch_size = batch_size
