@@ -55,6 +55,11 @@ class Text(_Strict):
     tokenizer: str = "tokenizer.json"
     max_tokens: int = Field(gt=2)
     encoder: str  # which frozen text encoder the graph embeds
+    # the encoder's kind (model/towers.py), token feature width and the special tokens its
+    # tokenizer adds; a bundle from before these fields was MiniLM's
+    kind: str = "minilm"
+    dim: int = Field(default=384, gt=0)
+    special_tokens: dict[str, dict[str, Any] | None] | None = None
 
 
 class Encoding(_Strict):

@@ -64,7 +64,7 @@ def _export(args, parser, log) -> int:
     from model import export_samples
     from model.config import TrainConfig
     from model.data.sources import describe
-    from model.text import MAX_TOKENS, TextEncoder
+    from model.towers import TextTower
     from model.train import load_weights
 
     start = time.perf_counter()
@@ -78,11 +78,11 @@ def _export(args, parser, log) -> int:
         check, calibration = export_samples.read(Path(args.checkpoint).parent, record["train_config"], needed)
     except FileNotFoundError as exc:
         parser.error(str(exc))
-    text = TextEncoder()
+    text = TextTower(model.cfg.text_encoder)  # its folder must be where the run found it
     out = fresh_folder(args.out)
     log(f"exporting {args.checkpoint} to {out}")
     export_graphs(model, text, out)
-    write_tokenizer(out, MAX_TOKENS)
+    write_tokenizer(out, text)
     training = {k: record.get(k) for k in ("steps", "train_minutes", "hardware")} | {
         "data": describe(data), "checkpoint_sha256": sha256_of(Path(args.checkpoint)),
     }
@@ -93,7 +93,7 @@ def _export(args, parser, log) -> int:
         full = json.loads(args.evaluation.read_text())
         evaluation = {k: full[k] for k in ("summary", "presence", "by_part", "by_kind") if k in full}
     name = f"llgd-{data.source}"
-    write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version, name=name))
+    write_manifest(out, build_manifest(model, text, time_points, out, training, evaluation, args.version, name=name))
 
     log(f"checking parity on random inputs and {args.parity_samples} evaluation samples")
     report: dict = {"bundle": str(out), "checkpoint": str(args.checkpoint)}
@@ -101,7 +101,7 @@ def _export(args, parser, log) -> int:
     if parity["passed"] and args.quantize:
         log("quantizing the text and encoder graphs to int8 (into the same bundle)")
         int8 = add_int8(out, check, calibration)
-        write_manifest(out, build_manifest(model, time_points, out, training, evaluation, args.version, int8, name=name))
+        write_manifest(out, build_manifest(model, text, time_points, out, training, evaluation, args.version, int8, name=name))
         log(f"measuring int8 against float32 on {min(args.int8_samples, len(check))} validation samples")
         report["int8"] = check_int8(out, check[:args.int8_samples], log)
     load_manifest(out)  # the written bundle verifies

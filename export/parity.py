@@ -21,7 +21,8 @@ from core.manifest import Check, Int8, load_manifest
 from core.precision import INT8_CHECK_TOLERANCE, cpu_flags, instruction_set, int8_kernels, machine
 from model.networks import LLGD
 from model.predict import Predictor
-from model.text import TextEncoder, TextFeatures
+from model.text import TextFeatures
+from model.towers import TextTower
 from service.runtime import Bundle
 
 TOLERANCE = 1e-4
@@ -39,7 +40,15 @@ def decisions(bundle: Bundle, samples, features: np.ndarray, steps: int, seed: i
     return flags, vectors
 
 
-def check_parity(model: LLGD, text: TextEncoder, folder: Path, samples: list, log: Callable[[str], None]) -> dict:
+def random_tokens(bundle: Bundle, rng: np.random.Generator, rows: int, length: int) -> np.ndarray:
+    """(rows, length + 2) ids as the bundle's tokenizer makes them: its start and end tokens
+    around random ids of its vocabulary (any encoder's, not one vocabulary's numbers)."""
+    start, end = bundle.tokenizer.encode("").ids[:1], bundle.tokenizer.encode("").ids[1:]
+    body = rng.integers(0, bundle.tokenizer.get_vocab_size(), (rows, length))
+    return np.concatenate([np.tile(np.array(start, np.int64), (rows, 1)), body, np.tile(np.array(end, np.int64), (rows, 1))], 1)
+
+
+def check_parity(model: LLGD, text: TextTower, folder: Path, samples: list, log: Callable[[str], None]) -> dict:
     """ONNX Runtime vs torch: random inputs, the run's own ``samples``, success decisions."""
     bundle = Bundle(folder)
     rng = np.random.default_rng(0)
@@ -53,7 +62,7 @@ def check_parity(model: LLGD, text: TextEncoder, folder: Path, samples: list, lo
     diffs |= dict.fromkeys(("condition_features_relative", "score_relative", "score_shared_relative"), 0.0)
     for b in (1, 3, 64):
         image = rng.standard_normal((b, 3, size, size)).astype(np.float32)
-        ids = np.concatenate([np.full((b, 1), 101), rng.integers(1000, 29000, (b, 10)), np.full((b, 1), 102)], 1)
+        ids = random_tokens(bundle, rng, b, 10)
         mask = np.ones_like(ids)
         mask[0, 6:] = 0  # one padded row
         with torch.no_grad():

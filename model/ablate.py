@@ -20,7 +20,6 @@ from core.metrics import harmonic_mean, success_rate
 from .config import TrainConfig, apply_overrides
 from .data.synthetic import SyntheticDataset
 from .predict import Predictor
-from .text import TextFeatures
 from .train import load_weights, train
 
 # name -> overrides of the default config
@@ -37,9 +36,9 @@ ARMS = {
 }
 
 
-def score(weights: Path, text: TextFeatures, count: int, seed: int = 0) -> dict[str, float]:
+def score(weights: Path, count: int, seed: int = 0) -> dict[str, float]:
     model, time_points, _ = load_weights(weights)
-    predictor = Predictor(model, text, time_points)
+    predictor = Predictor(model, None, time_points)
     sampler, steps = ("regression", None) if model.objective == "regression" else ("consistency", 3)
     out = {}
     for split in ("test_seen", "test_unseen"):
@@ -61,7 +60,6 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
-    text = TextFeatures()
     for name, overrides in ARMS.items():
         if args.only and name not in args.only:
             continue
@@ -71,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"== {name}: {' '.join(overrides) or 'defaults'}", file=sys.stderr, flush=True)
         weights = train(cfg)
         results[name] = ({"overrides": overrides, "minutes": cfg.max_minutes, "max_steps": cfg.max_steps, "samples": args.samples}
-                         | score(weights, text, args.samples))
+                         | score(weights, args.samples))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))
     print("| arm | test_seen | test_unseen | H |\n| --- | --- | --- | --- |")

@@ -21,16 +21,15 @@ from core.metrics import harmonic_mean
 from .data.synthetic import SyntheticDataset
 from .evaluate import SPLITS, _successes
 from .predict import Predictor
-from .text import TextFeatures
 from .train import load_weights
 
 
-def per_scene_success(checkpoint: str, scenes: dict[str, list], steps: int, seeds: int, text: TextFeatures) -> dict[str, np.ndarray]:
+def per_scene_success(checkpoint: str, scenes: dict[str, list], steps: int, seeds: int) -> dict[str, np.ndarray]:
     """{split: (seeds, scenes) bool}: one draw of the consistency sampler per scene and seed."""
     model, time_points, _ = load_weights(checkpoint)
     if model.objective != "consistency":
         raise ValueError(f"{checkpoint} is a {model.objective!r} model; model.compare scores the consistency sampler")
-    predictor = Predictor(model, text, time_points)
+    predictor = Predictor(model, None, time_points)
     out = {}
     for split, present in scenes.items():
         condition = predictor.condition(present)
@@ -67,11 +66,10 @@ def main(argv: list[str] | None = None) -> None:
     for path in args.checkpoints:
         if not Path(path).exists():
             parser.error(f"no checkpoint at {path}")
-    text = TextFeatures()
     scenes = {split: [s for s in SyntheticDataset(split, args.samples) if s.present] for split in SPLITS}
     flags = {}
     for path in args.checkpoints:
-        flags[path] = per_scene_success(path, scenes, args.steps, args.seeds, text)
+        flags[path] = per_scene_success(path, scenes, args.steps, args.seeds)
         h = seed_h(flags[path])
         print(f"{path}: H by seed {' '.join(f'{v:.4f}' for v in h)}  mean {h.mean():.4f}", flush=True)
     reference = args.checkpoints[0]

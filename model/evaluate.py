@@ -54,7 +54,6 @@ from .data import sources
 from .data.synthetic import SyntheticDataset
 from .pipeline import at_input_size
 from .predict import Predictor
-from .text import TextFeatures
 from .train import load_weights
 
 SPLITS = ("test_seen", "test_unseen")
@@ -135,14 +134,13 @@ def evaluate(checkpoint: str, regression: str | None, count: int | None, seed: i
              data: sources.DataConfig | None = None, full: bool = True) -> dict:
     model, time_points, record = load_weights(checkpoint)
     data = data or TrainConfig.from_dict(record["train_config"]).data
-    text = TextFeatures()
-    predictor = Predictor(model, text, time_points)
+    predictor = Predictor(model, None, time_points)
     reg_predictor = None
     if regression:
         reg_model, _, _ = load_weights(regression)
         if reg_model.objective != "regression":
             raise ValueError(f"{regression} is not a regression-baseline model")
-        reg_predictor = Predictor(reg_model, text)
+        reg_predictor = Predictor(reg_model)
     rows, by_part, by_kind, presence = [], [], [], []
     for split, (samples, left_out, reader) in test_sets(data, count, model.cfg.input_size, log).items():
         present = [s for s in samples if s.present]

@@ -22,11 +22,16 @@ SAMPLERS = ("consistency", "ode", "regression")
 
 
 class Predictor:
-    """``model`` in eval mode with its text features and the time points of each step count."""
+    """``model`` in eval mode with its text features (by default the process's shared ones of
+    the model's ``text_encoder``) and the time points of each step count."""
 
-    def __init__(self, model: LLGD, text: TextFeatures, time_points: dict[int, list[float]] | None = None, batch_size: int = 128):
+    def __init__(self, model: LLGD, text: TextFeatures | None = None, time_points: dict[int, list[float]] | None = None,
+                 batch_size: int = 128):
         self.model = model.eval()
-        self.text = text
+        spec = model.cfg.text_encoder
+        self.text = TextFeatures.shared(spec) if text is None else text
+        if self.text.spec != spec:
+            raise ValueError(f"the model reads the text encoder {spec!r}; these text features are {self.text.spec!r}'s")
         self.time_points = {int(k): list(v) for k, v in (time_points or {}).items()}
         self.batch_size = batch_size
         self.device = next(model.parameters()).device  # the inputs follow the model (CPU or a GPU)

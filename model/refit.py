@@ -111,7 +111,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     model, _, record = load_weights(rcfg.checkpoint)
     cfg = TrainConfig.from_dict(record["train_config"])
     digest = sha256_of(Path(rcfg.checkpoint))
-    text = TextFeatures()
+    text = TextFeatures.shared(cfg.model.text_encoder)
     # the stage-1 run's packed set of its own source (packed again if this machine lacks it),
     # and its validation samples: the time points are tuned on the same source
     name, source, validation = trainset.training_source(cfg)

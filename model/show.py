@@ -16,7 +16,6 @@ from core.grasp import is_success
 from .data.contact_sheet import contact_sheet
 from .data.synthetic import SPLITS, SyntheticDataset
 from .predict import Predictor
-from .text import TextFeatures
 from .train import load_weights
 
 
@@ -31,7 +30,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     model, time_points, _ = load_weights(args.checkpoint)
-    predictor = Predictor(model, TextFeatures(), time_points)
+    predictor = Predictor(model, None, time_points)
     samples = [s for s in SyntheticDataset(args.split, 200) if s.present]
     preds = predictor.predict(samples, "consistency", args.steps, seed=0)
     flags = [is_success(p, s.grasps) for p, s in zip(preds, samples)]

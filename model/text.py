@@ -70,17 +70,32 @@ class TextEncoder(nn.Module):
 
 class TextFeatures:
     """Token features of prompts, computed once per distinct prompt (the encoder is frozen,
-    so a prompt's features never change) and kept as float16. Prompts are encoded 64 at a
-    time: the packer's peak memory is its largest batch's activations, which at 256 a batch
-    (Grasp-Anything++'s instructions are long) rose and fell by ~100 MiB from shard to
-    shard, so that its peak over 45 shards stood 62 MiB above its peak over 5."""
+    so a prompt's features never change) and kept as float16. The encoder is the
+    ``model.towers.TextTower`` of ``spec`` (a model's ``text_encoder``), or the one given.
+    Prompts are encoded 64 at a time: the packer's peak memory is its largest batch's
+    activations, which at 256 a batch (Grasp-Anything++'s instructions are long) rose and
+    fell by ~100 MiB from shard to shard, so that its peak over 45 shards stood 62 MiB above
+    its peak over 5."""
 
-    def __init__(self, encoder: TextEncoder | None = None, tokenizer=None, batch_size: int = 64) -> None:
-        self.encoder = encoder or TextEncoder()
-        self.tokenizer = tokenizer or load_tokenizer()
+    def __init__(self, encoder=None, batch_size: int = 64, spec: str = "minilm") -> None:
+        if encoder is None:
+            from .towers import TextTower
+
+            encoder = TextTower(spec)
+        self.encoder, self.tokenizer = encoder, encoder.tokenizer
         self.batch_size = batch_size
         self._cache: dict[str, np.ndarray] = {}
-        self.name = ENCODER_NAME
+        self.spec, self.name, self.dim = encoder.spec, encoder.identity, encoder.dim
+
+    _shared: dict[str, "TextFeatures"] = {}
+
+    @classmethod
+    def shared(cls, spec: str = "minilm") -> "TextFeatures":
+        """One instance per text encoder in a process: loading one takes seconds, and every
+        model that reads it gets the same features."""
+        if spec not in cls._shared:
+            cls._shared[spec] = cls(spec=spec)
+        return cls._shared[spec]
 
     def __len__(self) -> int:
         return len(self._cache)
@@ -90,7 +105,7 @@ class TextFeatures:
         self._cache.update(zip(todo, self.encode(todo)))
 
     def encode(self, prompts: Sequence[str]) -> list[np.ndarray]:
-        """Each prompt's (L_i, 384) float16 token features, in order, kept nowhere (a
+        """Each prompt's (L_i, dim) float16 token features, in order, kept nowhere (a
         packer encodes each shard's prompts and lets them go)."""
         order = sorted(range(len(prompts)), key=lambda i: len(prompts[i]))  # similar lengths batch well
         out: list = [None] * len(prompts)
@@ -104,14 +119,14 @@ class TextFeatures:
         return out
 
     def batch(self, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(features (B, L, 384) float32, mask (B, L) int64), L = the longest prompt padded
+        """(features (B, L, dim) float32, mask (B, L) int64), L = the longest prompt padded
         to a multiple of PAD_MULTIPLE."""
         self.add(prompts)
         return pad_features([self._cache[p] for p in prompts])
 
 
 def pad_features(feats: Sequence[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stack (L_i, 384) token features into (B, L, 384) with a (B, L) 0/1 mask."""
+    """Stack (L_i, D) token features into (B, L, D) with a (B, L) 0/1 mask."""
     length = padded_length(max(len(f) for f in feats))
     out = np.zeros((len(feats), length, feats[0].shape[1]), np.float32)
     mask = np.zeros((len(feats), length), np.int64)

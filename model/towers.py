@@ -74,6 +74,23 @@ def is_pretrained(spec: str, allowed: tuple[str, ...] = IMAGE_KINDS) -> bool:
 # --- the folder, checked before transformers sees it -------------------------------------
 
 
+def weights_digest(folder: Path) -> str:
+    """sha256 over a folder's weight files (a sharded checkpoint's shards in name order):
+    what names a tower's features in a pack's identity, so that other weights under the
+    same folder name are never mistaken for these."""
+    h = hashlib.sha256()
+    for name in WEIGHTS:
+        index = folder / f"{name}.index.json"
+        files = sorted(set(_read_json(index)["weight_map"].values())) if index.is_file() else [name]
+        if all((folder / f).is_file() for f in files):
+            for f in files:
+                with open(folder / f, "rb") as fh:
+                    while chunk := fh.read(1 << 24):
+                        h.update(chunk)
+            return h.hexdigest()
+    raise TowerError(f"{folder}: missing {_missing_weights(folder)}")
+
+
 def _read_json(path: Path) -> dict:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
@@ -248,6 +265,13 @@ class ImageTower(nn.Module):
             )
         return hidden[:, self.n_special :]
 
+    @property
+    def identity(self) -> str:
+        """Kind, folder name and the weights' sha256: what a checkpoint records of the tower."""
+        if not hasattr(self, "_identity"):
+            self._identity = f"{self.kind}:{self.folder.resolve().name}@{weights_digest(self.folder)[:16]}"
+        return self._identity
+
     def describe(self) -> dict:
         return {
             "kind": self.kind,
@@ -275,7 +299,7 @@ class TextTower(nn.Module):
     def __init__(self, spec: str = "minilm") -> None:
         super().__init__()
         kind, folder = parse_spec(spec, TEXT_KINDS)
-        self.kind, self.folder = kind, folder
+        self.spec, self.kind, self.folder = spec, kind, folder
         if folder is None:
             self._init_minilm()
             return
@@ -329,6 +353,16 @@ class TextTower(nn.Module):
     def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
         out = self.model(input_ids=input_ids, attention_mask=attention_mask)
         return out if self.kind == "minilm" else out.last_hidden_state  # TextEncoder gives the tensor
+
+    @property
+    def identity(self) -> str:
+        """What names this tower's features (a pack's, a checkpoint's): MiniLM's model name,
+        else kind, folder name and the weights' sha256."""
+        if self.kind == "minilm":
+            return self.name
+        if not hasattr(self, "_identity"):
+            self._identity = f"{self.kind}:{self.name}@{weights_digest(self.folder)[:16]}"
+        return self._identity
 
     def special_tokens(self) -> dict:
         """pad, start (BERT's CLS, CLIP's BOS) and end (SEP, EOS), each {"token", "id"}; the

@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,6 @@ from torch import nn
 
 from core.metrics import success_rate
 from core.grasp import is_success
-from core.sampler import default_time_points
 from core.schedule import NoiseSchedule
 
 from . import export_samples, trainset
@@ -103,7 +103,8 @@ def ema_update(ema: nn.Module, model: nn.Module, decay: float, step: int | None 
     if step is not None:
         decay = min(decay, (1.0 + step) / (10.0 + step))
     for e, p in zip(ema.parameters(), model.parameters()):
-        e.lerp_(p.detach(), 1.0 - decay)
+        if p.requires_grad:  # a frozen pretrained tower's copies stay equal: no pass over its weights a step
+            e.lerp_(p.detach(), 1.0 - decay)
     for e, b in zip(ema.buffers(), model.buffers()):
         e.copy_(b)
 
@@ -198,10 +199,18 @@ def save_weights(path: Path, ema: LLGD, cfg: TrainConfig, time_points: dict[int,
             "time_points": {str(k): v for k, v in time_points.items()},
             "state_dict": ema.state_dict(),
             "train_config": cfg.to_dict(),
+            # the frozen weights the state_dict leaves out are these folders' (TowerEncoder)
+            "towers": towers_of(ema),
             **extra,
         },
         path,
     )
+
+
+def towers_of(model: LLGD) -> dict[str, str]:
+    """The pretrained image tower a model reads, by its identity (kind, folder, sha256)."""
+    image = getattr(model.encoder.image, "tower", None)
+    return {"image": image.identity} if image is not None else {}
 
 
 def initialise_from(model: LLGD, path: str | Path) -> str:
@@ -233,6 +242,10 @@ def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[s
     # Weights saved before ``film`` was a field were trained without it.
     model_config = ModelConfig(**({"film": False} | record["model_config"]))
     model = LLGD(model_config, NoiseSchedule.from_dict(record["schedule"]), record["objective"])
+    for role, identity in record.get("towers", {}).items():
+        if towers_of(model)[role] != identity:
+            raise ValueError(f"{path} was trained with the {role} tower {identity}; {model_config.encoder} holds "
+                             f"{towers_of(model)[role]}: other weights under that folder")
     model.load_state_dict(record["state_dict"])
     return model.eval(), {int(k): v for k, v in record["time_points"].items()}, record
 
@@ -269,7 +282,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed + rank)
 
-    text = TextFeatures()
+    text = TextFeatures.shared(cfg.model.text_encoder)
+    if cfg.model.text_encoder != "minilm" and cfg.model.text_dim != text.dim:  # recorded: a checkpoint loads without the tower
+        if cfg.model.text_dim:
+            raise ValueError(f"model.text_dim is {cfg.model.text_dim}; {cfg.model.text_encoder}'s width is {text.dim}")
+        cfg = replace(cfg, model=replace(cfg.model, text_dim=text.dim))
     name, source, validation = trainset.training_source(cfg)
     val_samples = list(validation()) if main_rank else []
     if main_rank:

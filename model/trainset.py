@@ -387,7 +387,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(args.config, args.set)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     log(f"data: {describe(cfg.data)}")
-    for folder in filter(None, pack(cfg, TextFeatures(), log)):
+    for folder in filter(None, pack(cfg, TextFeatures(spec=cfg.model.text_encoder), log)):
         print(folder)
 
 

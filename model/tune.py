@@ -13,7 +13,6 @@ import torch
 
 from .config import TrainConfig
 from .predict import Predictor
-from .text import TextFeatures
 from .train import load_weights, tune_time_points, validate
 from .trainset import training_source
 
@@ -31,7 +30,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.val_samples:
         cfg.val_samples = args.val_samples  # the synthetic source's; a dataset's validation keys are fixed
     val = list(training_source(cfg)[2]())  # the run's own source's validation samples
-    predictor = Predictor(model, TextFeatures())
+    predictor = Predictor(model)
     points = tune_time_points(predictor, val, (args.steps,))
     print(", ".join(f"{k} {v:.3f}" for k, v in validate(predictor, val, steps_list=(1, 3, 10)).items()))
     record["time_points"] = {str(k): v for k, v in points.items()}

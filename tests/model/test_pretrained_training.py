@@ -1,0 +1,95 @@
+"""The paper's encoders in the model: tiny random-weight CLIP, ViT, DINOv2 and BERT folders
+(tests/model/tower_fixtures.py) as ``model.encoder`` / ``model.text_encoder``, trained a
+few steps through model.train on the synthetic source, and the default checkpoint unchanged."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ["HF_HUB_OFFLINE"] = "1"
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))  # the tests are not a package
+from tower_fixtures import IMAGE, write_tiny_bert, write_tiny_clip, write_tiny_dinov2, write_tiny_vit  # noqa: E402
+
+from model.config import TrainConfig, apply_overrides  # noqa: E402
+from model.predict import Predictor  # noqa: E402
+from model.text import TextFeatures  # noqa: E402
+from model.towers import TowerError  # noqa: E402
+from model.train import WEIGHTS, load_weights, train  # noqa: E402
+
+TINY = [
+    f"model.input_size={IMAGE['image_size']}", "model.width=8", "model.dim=32", "model.heads=2", "model.fusion_layers=1",
+    "model.condition_dim=32", "model.hidden=64", "model.local_grid=3", "model.local_spacing=4", "train_samples=160",
+    "val_samples=16", "batch_size=16", "warmup_steps=2", "log_every=2", "data_workers=1", "tune_steps=1", "N=50",
+    "lr=3e-3", "eval_every_minutes=1000", "bf16=false", "max_steps=12", "threads=1",
+]
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("towers")
+    return {"clip": write_tiny_clip(root / "clip"), "bert": write_tiny_bert(root / "bert"),
+            "vit": write_tiny_vit(root / "vit"), "dinov2": write_tiny_dinov2(root / "dinov2")}
+
+
+def _losses(run: Path) -> list[dict]:
+    return [r for r in map(json.loads, (run / "log.jsonl").read_text().splitlines()) if r["kind"] == "train"]
+
+
+@pytest.mark.parametrize("image, text", [("clip", "clip"), ("vit", "bert"), ("dinov2", "minilm"), ("cnn", "bert")])
+def test_a_few_steps_with_each_encoder_kind_make_the_losses_fall(folders, tmp_path, image, text):
+    image_spec = {"clip": f"clip:{folders['clip']}", "vit": f"hf:{folders['vit']}", "dinov2": f"hf:{folders['dinov2']}",
+                  "cnn": "cnn"}[image]
+    text_spec = {"clip": f"clip:{folders['clip']}", "bert": f"bert:{folders['bert']}", "minilm": "minilm"}[text]
+    cfg = apply_overrides(TrainConfig(), TINY + [f"model.encoder={image_spec}", f"model.text_encoder={text_spec}",
+                                                 f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}"])
+    weights = train(cfg)
+    rows = _losses(weights.parent)
+    first, last = rows[0], rows[-1]
+    assert last["detection"] < first["detection"] and last["score"] < first["score"], (first, last)
+    model, time_points, record = load_weights(weights)
+    assert record["model_config"]["text_dim"] == TextFeatures.shared(text_spec).dim or text == "minilm"
+    if image != "cnn":  # the tower's frozen weights did not move; the projection into the fusion did
+        tower = model.encoder.image.tower.model
+        fresh = type(model.encoder.image.tower)(image_spec).model
+        assert all(torch.equal(a, b) for a, b in zip(tower.state_dict().values(), fresh.state_dict().values()))
+    from model.data.synthetic import SyntheticDataset
+
+    samples = [s for s in SyntheticDataset("test_seen", 4) if s.present]
+    preds = Predictor(model, None, time_points).predict(samples, "consistency", 3, seed=0)
+    assert len(preds) == len(samples)
+
+
+def test_a_tower_needs_the_input_size_of_its_resolution_and_a_folder(folders, tmp_path):
+    cfg = apply_overrides(TrainConfig(), TINY + ["model.input_size=64", f"model.encoder=clip:{folders['clip']}",
+                                                 f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}"])
+    with pytest.raises(ValueError, match="input_size must be .*32"):
+        train(cfg)
+    missing = tmp_path / "no-such-clip"
+    cfg = apply_overrides(TrainConfig(), TINY + [f"model.encoder=clip:{missing}", f"run_dir={tmp_path / 'run2'}"])
+    with pytest.raises(TowerError, match=f"{missing}: no such folder") as e:
+        train(cfg)
+    assert "\n" not in str(e.value)
+
+
+def test_predictor_refuses_text_features_of_another_encoder(folders):
+    cfg = apply_overrides(TrainConfig(), TINY + [f"model.text_encoder=bert:{folders['bert']}"])
+    from model.networks import LLGD
+    from model.train import schedule_of
+
+    model = LLGD(apply_overrides(cfg, ["model.text_dim=32"]).model, schedule_of(cfg))
+    with pytest.raises(ValueError, match="reads the text encoder"):
+        Predictor(model, TextFeatures.shared("minilm"))
+
+
+def test_the_committed_default_checkpoint_loads_as_before():
+    model, time_points, record = load_weights(Path(__file__).parents[2] / "models" / "default" / WEIGHTS)
+    assert model.cfg.text_encoder == "minilm" and model.cfg.text_dim == 0 and model.cfg.encoder == "cnn"
+    assert model.encoder.text_proj[0].in_features == 384
+    assert "text_encoder" not in record["model_config"]  # written before the key: its default is what it had
