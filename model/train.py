@@ -175,7 +175,9 @@ def save_curves(log_path: Path, out: Path) -> None:
         pts = [(r["step"], r[key]) for r in train if key in r]
         if pts:
             axes[0].plot(*zip(*pts), label=key)
-    axes[0].set_yscale("log"), axes[0].set_xlabel("step"), axes[0].set_title("training losses"), axes[0].legend()
+    axes[0].set_yscale("log"), axes[0].set_xlabel("step"), axes[0].set_title("training losses")
+    if train:  # a run shorter than log_every logged no loss
+        axes[0].legend()
     for key in ("val_success_1", "val_success_3"):
         pts = [(r["step"], r[key]) for r in val if key in r]
         if pts:

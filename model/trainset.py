@@ -56,19 +56,26 @@ class ShardError(Exception):
     """A pack that must not be read: stale (another identity) or half-written."""
 
 
-def folder_name(split: str, seed: int, size: int, input_size: int) -> str:
+def _text_suffix(text_encoder: str) -> str:
+    """MiniLM's packs keep the names they always had; another text encoder's features go to
+    a pack of their own (its meta.json's identity still refuses other weights under the same
+    folder), so that switching encoders never meets a "stale" pack."""
+    return "" if text_encoder == "minilm" else "-text-" + hashlib.sha256(text_encoder.encode()).hexdigest()[:8]
+
+
+def folder_name(split: str, seed: int, size: int, input_size: int, text_encoder: str = "minilm") -> str:
     """Names everything a synthetic set's packed contents depend on, so that a stale cache
     is never read."""
     encoding = ENCODING.name.replace("/", "-")
-    return f"{DATASET_VERSION}-{split}-seed{seed}-n{size}-{input_size}px-{encoding}-shards"
+    return f"{DATASET_VERSION}-{split}-seed{seed}-n{size}-{input_size}px-{encoding}{_text_suffix(text_encoder)}-shards"
 
 
-def source_folder_name(source: str, identity: str, size: int, input_size: int) -> str:
+def source_folder_name(source: str, identity: str, size: int, input_size: int, text_encoder: str = "minilm") -> str:
     """The same for a dataset read from disk: ``identity`` names its folders, split and keys
     in order (``model.data.sources``), hashed."""
     encoding = ENCODING.name.replace("/", "-")
     digest = hashlib.sha256(identity.encode()).hexdigest()[:16]
-    return f"{source}-{digest}-n{size}-{input_size}px-{encoding}-shards"
+    return f"{source}-{digest}-n{size}-{input_size}px-{encoding}{_text_suffix(text_encoder)}-shards"
 
 
 def identity_of(name: str, input_size: int, text_encoder: str, shard_samples: int) -> dict[str, Any]:
@@ -354,7 +361,7 @@ def replay_source(cfg) -> tuple[str, SyntheticDataset]:
     first ``replay_samples`` of ``train_seed``, the same pack the synthetic source makes of
     that many scenes."""
     size = cfg.model.input_size
-    return (folder_name("train", cfg.train_seed, cfg.replay_samples, size),
+    return (folder_name("train", cfg.train_seed, cfg.replay_samples, size, cfg.model.text_encoder),
             SyntheticDataset("train", cfg.replay_samples, seed=cfg.train_seed))
 
 
@@ -405,7 +412,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     it learns."""
     data, size = cfg.data, cfg.model.input_size
     if data.source == sources.SYNTHETIC:
-        name = folder_name("train", cfg.train_seed, cfg.train_samples, size)
+        name = folder_name("train", cfg.train_seed, cfg.train_samples, size, cfg.model.text_encoder)
         return (name, SyntheticDataset("train", cfg.train_samples, seed=cfg.train_seed),
                 lambda: SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed))
     train, val = sources.train_and_validation(data)
@@ -419,7 +426,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
         if replayed:
             yield from SyntheticDataset("train", replayed, seed=cfg.val_seed)
 
-    return source_folder_name(data.source, identity, len(train), size), train, validation
+    return source_folder_name(data.source, identity, len(train), size, cfg.model.text_encoder), train, validation
 
 
 if __name__ == "__main__":

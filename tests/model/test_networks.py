@@ -30,7 +30,7 @@ def test_text_encoder_is_the_real_frozen_minilm(text):
     assert sum(p.numel() for p in enc.parameters()) > 22_000_000
     assert not any(p.requires_grad for p in enc.parameters())
     enc.train()
-    assert not enc.bert.training  # dropout stays off
+    assert not enc.model.bert.training  # dropout stays off (the MiniLM tower wraps model.text.TextEncoder)
     ids, mask = tokenize(load_tokenizer(), ["grasp the red mug", "pick up the knife by its handle please"])
     assert ids[0, 0].item() == 101 and mask.shape == ids.shape  # [CLS] first, padded batch
     feats = enc(ids, mask)

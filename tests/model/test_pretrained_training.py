@@ -18,16 +18,19 @@ sys.path.insert(0, str(Path(__file__).parent))  # the tests are not a package
 from tower_fixtures import IMAGE, write_tiny_bert, write_tiny_clip, write_tiny_dinov2, write_tiny_vit  # noqa: E402
 
 from model.config import TrainConfig, apply_overrides  # noqa: E402
+from model.losses import objective_losses  # noqa: E402
 from model.predict import Predictor  # noqa: E402
 from model.text import TextFeatures  # noqa: E402
 from model.towers import TowerError  # noqa: E402
-from model.train import WEIGHTS, load_weights, train  # noqa: E402
+from model.stream import batch_of, to_batch  # noqa: E402
+from model.train import WEIGHTS, head_options, load_weights, total_loss, train  # noqa: E402
+from model.trainset import Shards  # noqa: E402
 
 TINY = [
     f"model.input_size={IMAGE['image_size']}", "model.width=8", "model.dim=32", "model.heads=2", "model.fusion_layers=1",
     "model.condition_dim=32", "model.hidden=64", "model.local_grid=3", "model.local_spacing=4", "train_samples=160",
     "val_samples=16", "batch_size=16", "warmup_steps=2", "log_every=2", "data_workers=1", "tune_steps=1", "N=50",
-    "lr=3e-3", "eval_every_minutes=1000", "bf16=false", "max_steps=12", "threads=1",
+    "lr=3e-3", "eval_every_minutes=1000", "bf16=false", "threads=1",
 ]
 
 
@@ -42,23 +45,39 @@ def _losses(run: Path) -> list[dict]:
     return [r for r in map(json.loads, (run / "log.jsonl").read_text().splitlines()) if r["kind"] == "train"]
 
 
+def _fixed_batch_loss(weights: Path, cfg: TrainConfig) -> float:
+    """L_total of ``weights`` on the pack's first 16 samples with fixed noise (seed 0): the
+    same batch and draws for every model, so two models' numbers compare."""
+    model, _, _ = load_weights(weights)
+    pack = next(Path(cfg.cache_dir).glob("*-shards"))
+    batch = to_batch(batch_of(Shards(pack).read(range(16))), torch.device("cpu"))
+    boundaries = torch.tensor(model.schedule.boundaries(cfg.N), dtype=torch.float32)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        losses = objective_losses(model, model, batch, boundaries, cfg.grounding_sigma, **head_options(cfg, cfg.grasp_draw))
+    return total_loss(losses, cfg).item()
+
+
 @pytest.mark.parametrize("image, text", [("clip", "clip"), ("vit", "bert"), ("dinov2", "minilm"), ("cnn", "bert")])
 def test_a_few_steps_with_each_encoder_kind_make_the_losses_fall(folders, tmp_path, image, text):
     image_spec = {"clip": f"clip:{folders['clip']}", "vit": f"hf:{folders['vit']}", "dinov2": f"hf:{folders['dinov2']}",
                   "cnn": "cnn"}[image]
     text_spec = {"clip": f"clip:{folders['clip']}", "bert": f"bert:{folders['bert']}", "minilm": "minilm"}[text]
-    cfg = apply_overrides(TrainConfig(), TINY + [f"model.encoder={image_spec}", f"model.text_encoder={text_spec}",
-                                                 f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}"])
-    weights = train(cfg)
-    rows = _losses(weights.parent)
-    first, last = rows[0], rows[-1]
-    assert last["detection"] < first["detection"] and last["score"] < first["score"], (first, last)
-    model, time_points, record = load_weights(weights)
-    assert record["model_config"]["text_dim"] == TextFeatures.shared(text_spec).dim or text == "minilm"
+    keys = TINY + [f"model.encoder={image_spec}", f"model.text_encoder={text_spec}", f"cache_dir={tmp_path / 'cache'}"]
+    # one step (the start, nearly) and 30 from the same seed, scored on the same batch and noise
+    runs = {steps: train(apply_overrides(TrainConfig(), keys + [f"max_steps={steps}", f"run_dir={tmp_path / str(steps)}"]))
+            for steps in (1, 30)}
+    cfg = apply_overrides(TrainConfig(), keys)
+    before, after = (_fixed_batch_loss(runs[steps], cfg) for steps in (1, 30))
+    assert after < 0.9 * before, (before, after)
+    model, time_points, record = load_weights(runs[30])
+    assert record["model_config"]["text_dim"] == (0 if text == "minilm" else TextFeatures.shared(text_spec).dim)
     if image != "cnn":  # the tower's frozen weights did not move; the projection into the fusion did
         tower = model.encoder.image.tower.model
         fresh = type(model.encoder.image.tower)(image_spec).model
         assert all(torch.equal(a, b) for a, b in zip(tower.state_dict().values(), fresh.state_dict().values()))
+        assert not any(k.startswith("encoder.image.tower.") for k in record["state_dict"])  # the folder's, not the checkpoint's
+        assert record["towers"]["image"].startswith(f"{image_spec.split(':')[0]}:{image}@")
     from model.data.synthetic import SyntheticDataset
 
     samples = [s for s in SyntheticDataset("test_seen", 4) if s.present]
