@@ -9,7 +9,13 @@ trained ones cost: the numbers are the sizes', not the values'.
     .venv/bin/python -m bench.towers_full_size                 # ~5 minutes on 2 cores
     .venv/bin/python -m bench.towers_full_size --repeats 5 --only bert-base
 
-Prints a table and writes it to ``--out`` (bench/results/towers_full_size.json).
+Then training: model.train's steps a second with the random-weight CLIP ViT-B/16 vision
+tower frozen as ``model.encoder`` (224 px, the default fusion and heads, MiniLM's prompt
+features as always precomputed), run live on every batch (``image_feature_cache=false``)
+and reading its packed patch tokens (the default), with the bytes the pack stores per image
+and the packer's rate with the tower (``--train-steps 0`` leaves this out).
+
+Prints the tables and writes them to ``--out`` (bench/results/towers_full_size.json).
 """
 
 from __future__ import annotations
@@ -101,29 +107,122 @@ def measure(name: str, build, role: str, repeats: int, work: Path) -> dict:
     return row
 
 
+def training_rates(work: Path, steps: int, batch: int) -> dict:
+    """model.train with the full-size random CLIP ViT-B/16 vision tower, frozen: the median
+    seconds a step (after the first two) live and cached, the pack's bytes per image and
+    its packing rate."""
+    from transformers import CLIPVisionConfig, CLIPVisionModel
+
+    from model.config import TrainConfig, apply_overrides
+    from model.train import train
+    from model.trainset import TOKENS
+
+    folder = work / "clip-b16-vision"
+    torch.manual_seed(0)
+    CLIPVisionModel(CLIPVisionConfig(patch_size=16)).save_pretrained(str(folder))
+    rows = {}
+    for mode, cached in (("cached", "true"), ("live", "false")):
+        cfg = apply_overrides(TrainConfig(), [
+            f"model.encoder=clip:{folder}", "model.input_size=224", f"train_samples={4 * batch}", "val_samples=8",
+            f"batch_size={batch}", f"max_steps={steps if cached == 'true' else max(4, steps // 5)}", "log_every=1",
+            "warmup_steps=1", "eval_every_minutes=1000", "tune_steps=1", f"image_feature_cache={cached}", "bf16=false",
+            f"run_dir={work / mode}", f"cache_dir={work / ('cache-' + mode)}"])
+        start = time.perf_counter()
+        weights = train(cfg)
+        log = [json.loads(line) for line in (weights.parent / "log.jsonl").read_text().splitlines()]
+        minutes = [r["minutes"] for r in log if r["kind"] == "train"]
+        per_step = statistics.median(np.diff(minutes[1:]) * 60)
+        rows[mode] = {"steps": len(minutes), "s_per_step": round(per_step, 3), "steps_per_s": round(1 / per_step, 3),
+                      "run_s": round(time.perf_counter() - start, 1)}
+        pack = next((work / ("cache-" + mode)).glob("*-shards"))
+        if cached == "true":
+            tokens = sum(p.stat().st_size for p in pack.glob(f"shard-*/{TOKENS}.npy"))
+            rows[mode]["cache_bytes_per_image"] = tokens // (4 * batch)
+        rows[mode]["pack_bytes_per_image"] = sum(p.stat().st_size for p in pack.rglob("*.npy")) // (4 * batch)
+    rows["batch_size"], rows["speedup"] = batch, round(rows["live"]["s_per_step"] / rows["cached"]["s_per_step"], 1)
+    return rows
+
+
+# The paper's configuration (CLIP ViT-B/16 towers, an ALBEF fusion at BERT-base's width and
+# depth, the two heads) and a smaller one for a CPU: docs/model.md's recipe
+CONFIGS = {
+    "paper": ["model.dim=768", "model.heads=12", "model.fusion_layers=6", "model.condition_dim=768", "model.hidden=1024"],
+    "cpu": [],  # the default fusion and heads (d 128, 2 layers)
+}
+
+
+def training_flops(folder: Path, batch: int = 4) -> dict:
+    """FLOPs a sample (torch's FlopCounterMode: matmuls and convolutions, 2 per multiply-add)
+    of the frozen tower's forward and of a cached training step (the fusion and heads'
+    forward and backward, the losses' 8 noise draws included), for each of CONFIGS."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from model.config import TrainConfig, apply_overrides
+    from model.losses import Batch, objective_losses
+    from model.networks import LLGD
+    from model.train import head_options, schedule_of, total_loss
+
+    out = {}
+    for name, keys in CONFIGS.items():
+        cfg = apply_overrides(TrainConfig(), [f"model.encoder=clip:{folder}", "model.input_size=224", *keys])
+        model = LLGD(cfg.model, schedule_of(cfg))
+        enc = model.encoder.image
+        image = torch.zeros(batch, 3, 224, 224)
+        with torch.no_grad(), FlopCounterMode(display=False) as tower:
+            tokens = enc.patch_tokens(image)
+        text = torch.zeros(batch, 16, 384)
+        grasps = torch.zeros(batch, 4, 6)
+        b = Batch(tokens, text, torch.ones(batch, 16, dtype=torch.long), torch.ones(batch, dtype=torch.bool), grasps,
+                  torch.ones(batch, 4, dtype=torch.bool), torch.zeros(batch, 2))
+        boundaries = torch.tensor(model.schedule.boundaries(cfg.N), dtype=torch.float32)
+        with FlopCounterMode(display=False) as step:
+            losses = objective_losses(model, model, b, boundaries, cfg.grounding_sigma, **head_options(cfg, cfg.grasp_draw))
+            total_loss(losses, cfg).backward()
+        trained = sum(p.numel() for p in model.parameters() if p.requires_grad)
+        out[name] = {"keys": keys, "trained_parameters_m": round(trained / 1e6, 2),
+                     "tower_gflops_per_image": round(tower.get_total_flops() / batch / 1e9, 2),
+                     "cached_step_gflops_per_sample": round(step.get_total_flops() / batch / 1e9, 3)}
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--only", action="append", help="measure only these towers (repeatable)")
+    parser.add_argument("--train-steps", type=int, default=20, help="cached training steps (live: a fifth); 0: none")
+    parser.add_argument("--batch-size", type=int, default=32, help="training batch")
     parser.add_argument("--out", type=Path, default=Path("bench/results/towers_full_size.json"))
     args = parser.parse_args(argv)
-    rows = {}
+    rows, training = {}, None
     with tempfile.TemporaryDirectory() as work:
         for name, (build, role) in towers().items():
             if args.only and name not in args.only:
                 continue
             print(f"measuring {name} ...", flush=True)
             rows[name] = measure(name, build, role, args.repeats, Path(work))
+        if args.train_steps:
+            print("training with the CLIP ViT-B/16 vision tower, cached and live ...", flush=True)
+            training = training_rates(Path(work), args.train_steps, args.batch_size)
+            training["flops"] = training_flops(Path(work) / "clip-b16-vision")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), "unknown CPU")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"cpu": cpu, "repeats": args.repeats, "rows": rows}, indent=1))
+    args.out.write_text(json.dumps({"cpu": cpu, "threads": torch.get_num_threads(), "repeats": args.repeats,
+                                    "rows": rows, "training": training}, indent=1))
     print(f"| tower | parameters | cache / image | ONNX fp32 / int8 | torch | ORT fp32 | ORT int8 |  ({cpu}, batch 1)")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, r in rows.items():
         cache = f"{r['cache_bytes_per_image'] / 1024:.0f} KiB" if "cache_bytes_per_image" in r else "—"
         print(f"| {name} | {r['parameters_m']} M | {cache} | {r['onnx_fp32_mb']} / {r['onnx_int8_mb']} MB | {r['torch_ms']} ms | "
               f"{r['onnx_fp32_ms']} ms | {r['onnx_int8_ms']} ms |")
+    if training:
+        print(f"\ntraining, CLIP ViT-B/16 vision frozen, batch {training['batch_size']}: live "
+              f"{training['live']['s_per_step']} s a step, cached {training['cached']['s_per_step']} s a step "
+              f"({training['speedup']}x); the pack stores {training['cached']['cache_bytes_per_image'] / 1024:.0f} KiB "
+              f"of tokens an image ({training['cached']['pack_bytes_per_image'] / 1024:.0f} KiB in all)")
+        for name, f in training["flops"].items():
+            print(f"FLOPs a sample, {name} configuration ({f['trained_parameters_m']} M trained): the tower's forward "
+                  f"{f['tower_gflops_per_image']} G, a cached training step {f['cached_step_gflops_per_sample']} G")
 
 
 if __name__ == "__main__":

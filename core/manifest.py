@@ -62,6 +62,23 @@ class Text(_Strict):
     special_tokens: dict[str, dict[str, Any] | None] | None = None
 
 
+class ImageEncoder(_Strict):
+    """What encoder.onnx embeds of the image side: one of our own encoders trained from
+    scratch (``cnn``, ``vit``), or a pretrained tower (``clip``, ``hf``) named by its
+    identity (kind, folder name, sha256 of its weights), with its token width, resolution
+    and patch, and its own mean and std, which the graph applies after ``Preprocess``'s (so
+    that the service's preprocessing is one for every encoder). A bundle from before this
+    field has none."""
+
+    kind: str
+    name: str | None = None
+    dim: int | None = None
+    resolution: int | None = None
+    patch: int | None = None
+    mean: tuple[float, float, float] | None = None
+    std: tuple[float, float, float] | None = None
+
+
 class Encoding(_Strict):
     name: str
     size: int = GRASP_VECTOR_SIZE
@@ -116,6 +133,7 @@ class Manifest(_Strict):
     version: str
     preprocess: Preprocess
     text: Text
+    image_encoder: ImageEncoder | None = None
     encoding: Encoding
     schedule: Schedule
     time_points: dict[int, list[float]]  # step count -> network-call times, T first

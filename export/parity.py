@@ -145,8 +145,16 @@ def calibration_feeds(folder: Path, samples: list) -> list[dict]:
 
 
 INT8_FILES = {"text": "text.int8.onnx", "encoder": "encoder.int8.onnx"}
-INT8_METHOD = {"text.int8.onnx": "dynamic int8, MatMul/Gemm weights",
+DYNAMIC = "dynamic int8, MatMul/Gemm weights"
+INT8_METHOD = {"text.int8.onnx": DYNAMIC,
                "encoder.int8.onnx": f"static QDQ int8, Conv (per-channel weights, uint8 activations calibrated on {CALIBRATION_SAMPLES} training samples)"}
+
+
+def int8_method(manifest) -> dict[str, str]:
+    """How each int8 file is made: a pretrained image tower is a transformer, whose
+    MatMul weights are most of its bytes and time, quantized as the text graph is."""
+    tower = manifest.image_encoder is not None and manifest.image_encoder.kind in ("clip", "hf")
+    return INT8_METHOD | ({"encoder.int8.onnx": DYNAMIC} if tower else {})
 CHECK_FILE = "int8_check.npz"
 STARTUP_CHECK_SAMPLES = 8  # fixed inputs the service's start-up check runs int8 on
 CHECK_OUTPUTS = ["condition", "presence", "consistency_condition", "score_condition"]
@@ -181,8 +189,13 @@ def quantize_graphs(folder: Path, calibration: list) -> dict[str, str]:
         def get_next(self):
             return next(self.feeds, None)
 
-    quantize_static(str(folder / encoder), str(folder / INT8_FILES["encoder"]), Feeds(), quant_format=QuantFormat.QDQ,
-                    op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True)
+    if int8_method(manifest)["encoder.int8.onnx"] == DYNAMIC:
+        quantize_dynamic(str(folder / encoder), str(folder / INT8_FILES["encoder"]), weight_type=QuantType.QInt8,
+                         op_types_to_quantize=["MatMul", "Gemm"])
+    else:
+        quantize_static(str(folder / encoder), str(folder / INT8_FILES["encoder"]), Feeds(), quant_format=QuantFormat.QDQ,
+                        op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        per_channel=True)
     return dict(INT8_FILES)
 
 
@@ -206,7 +219,7 @@ def add_int8(folder: Path, check: list, calibration: list) -> Int8:
     check's file (from its ``check`` samples), added to the float32 bundle in ``folder``;
     returns the manifest's ``int8`` entry (the caller rewrites the manifest)."""
     graphs = quantize_graphs(folder, calibration)
-    return Int8(graphs=graphs, method=INT8_METHOD, check=write_check(folder, check))
+    return Int8(graphs=graphs, method=int8_method(load_manifest(folder, verify=False)), check=write_check(folder, check))
 
 
 INT8_STEPS = (1, 3, 10)
@@ -256,6 +269,6 @@ def check_int8(folder: Path, samples: list, log: Callable[[str], None], flags: f
     report["mean_success_drop"] = float(np.mean(drops))
     report["speedup"] = report["float32"]["encoder_ms_batch1"] / report["int8"]["encoder_ms_batch1"]
     report["fatal"], report["verdict"] = int8_verdict(report["mean_success_drop"], report["cpu"]["int8_kernels"])
-    report["method"] = INT8_METHOD
+    report["method"] = int8_method(load_manifest(folder, verify=False))
     log(f"int8: {report}")
     return report

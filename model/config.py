@@ -12,6 +12,7 @@ from .data.sources import SYNTHETIC, DataConfig
 from .networks import ModelConfig
 
 GRASP_DRAWS = ("coupled", "selective", "uniform")
+GPU_PRECISIONS = ("bf16", "fp16", "float32")
 
 
 @dataclass
@@ -37,6 +38,10 @@ class TrainConfig:
     data_workers: int = 2  # processes that pack
     shard_samples: int = 1000  # samples a shard of the pack
     loader_workers: int = 1  # DataLoader processes a training process reads its batches with (0: itself)
+    # a frozen pretrained image tower (model.encoder clip:/hf:, encoder_train_layers 0): its
+    # patch tokens are packed once (image_tokens.npy) and training runs the fusion and heads
+    # on them; false runs the tower on every batch (the same numbers, slower: to measure)
+    image_feature_cache: bool = True
     # draw samples with probability ∝ frequency(named part)^-part_balance, so that rare parts
     # (a bottle's cap is named in ~1% of prompts) are seen more often; 0 draws uniformly
     part_balance: float = 0.3
@@ -55,6 +60,9 @@ class TrainConfig:
     ema_decay: float = 0.999  # the weights that are evaluated and exported
     target_ema_decay: float = 0.95  # θ⁻, the consistency target (Song et al.'s μ for distillation)
     bf16: bool = True  # bfloat16 autocast for the condition encoder, where the CPU has AMX or AVX512-BF16 (else float32)
+    # on a GPU: "bf16" (autocast, Ampere and later), "fp16" (autocast with a gradient
+    # scaler, for older GPUs) or "float32"; the losses and the optimiser stay float32
+    gpu_precision: str = "bf16"
     # budget: training stops at whichever comes first; the LR follows the cosine of progress
     max_minutes: float = 70.0
     max_steps: int = 0  # 0: no step limit
@@ -108,6 +116,8 @@ class TrainConfig:
 
     def checked(self) -> "TrainConfig":
         self.data.checked()
+        if self.gpu_precision not in GPU_PRECISIONS:
+            raise ValueError(f"gpu_precision must be one of {', '.join(GPU_PRECISIONS)}, got {self.gpu_precision!r}")
         if not 0.0 <= self.replay < 1.0:
             raise ValueError(f"replay is the share of a batch drawn from the synthetic scenes: in [0, 1), got {self.replay}")
         if self.replay and self.data.source == SYNTHETIC:

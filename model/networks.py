@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -210,11 +211,48 @@ class TowerEncoder(nn.Module):
         self.register_state_dict_post_hook(_drop_frozen)
         self.register_load_state_dict_pre_hook(_keep_frozen)
 
+    def patch_tokens(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, N, tower dim): the tower's patch tokens of pipeline-normalised images."""
+        return self.tower(image * self.scale + self.shift)
+
     def forward(self, image):
-        tokens = self.proj(self.tower(image * self.scale + self.shift))  # (B, N, d)
+        """``image`` (B, 3, S, S) pipeline-normalised, or (B, N, tower dim) patch tokens the
+        frozen tower gave before (a pack's image_tokens: ``ImageFeatures``)."""
+        tokens = self.proj(image if image.dim() == 3 else self.patch_tokens(image))  # (B, N, d)
         b, n, d = tokens.shape
         grid = tokens.transpose(1, 2).reshape(b, d, self.tower.grid, self.tower.grid)
         return grid, grid, grid
+
+
+class ImageFeatures:
+    """A frozen pretrained image tower's patch tokens of packed images, computed once as
+    TowerEncoder computes them and kept as float16 (a pack's ``image_tokens.npy``), so that
+    training runs the fusion and the heads only. The tower is loaded on the first
+    ``encode``: a pack already made never loads it. ``name`` is the tower's identity."""
+
+    def __init__(self, cfg: ModelConfig, batch_size: int = 32) -> None:
+        from .towers import folder_identity
+
+        if cfg.encoder_train_layers:
+            raise ValueError("a tower that trains (model.encoder_train_layers > 0) has no frozen features to store")
+        self.cfg, self.batch_size = cfg, batch_size
+        self.name = folder_identity(cfg.encoder)
+        self._encoder: TowerEncoder | None = None
+
+    @torch.no_grad()
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        """(n, S, S, 3) uint8 model images -> (n, N, tower dim) float16 patch tokens."""
+        from .pipeline import normalise
+
+        if self._encoder is None:
+            device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+            self._encoder = TowerEncoder(self.cfg).to(device).eval()
+        device = self._encoder.scale.device
+        out = []
+        for a in range(0, len(images), self.batch_size):
+            batch = torch.from_numpy(normalise(np.asarray(images[a : a + self.batch_size]))).to(device)
+            out.append(self._encoder.patch_tokens(batch).half().cpu().numpy())
+        return np.concatenate(out)
 
 
 def _drop_frozen(module: TowerEncoder, state_dict, prefix: str, local_metadata) -> None:

@@ -87,8 +87,7 @@ def frozen_set(run: Path, file: str, digest: str, model: LLGD, cfg: TrainConfig,
                text: TextFeatures, log=print):
     """(conditions, mean_is_grasp, draw weights, grasps) of the present rows of one pack
     (the first ``limit`` of them, or all), packed again where this machine lacks it."""
-    data = trainset.Shards(trainset.build(Path(cfg.cache_dir), name, source, cfg.model.input_size, cfg.data_workers, text,
-                                          log, cfg.shard_samples))
+    data = trainset.Shards(trainset.build_for(cfg, name, source, text, log))
     rows = np.flatnonzero(data.column("present") & (data.column("counts") > 0))[:limit]
     y, uniform = load_conditions(run / file, digest, model, data, rows, cfg.model.input_size, log)
     return y, uniform, data.draw_weights(rows, cfg.part_balance), data.grasps(rows)

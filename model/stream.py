@@ -50,8 +50,12 @@ def pad_grasps(grasps: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def batch_of(samples: Samples) -> dict[str, torch.Tensor]:
     """A training batch as tensors (a dict, so DataLoader can pin it): all of each target's
-    grasps, padded, for the losses to draw among."""
-    images = torch.from_numpy(normalise(samples.images)).contiguous(memory_format=torch.channels_last)
+    grasps, padded, for the losses to draw among; ``image`` is the normalised images, or the
+    pack's image tokens where it stores them."""
+    if samples.images.dtype == np.uint8:
+        images = torch.from_numpy(normalise(samples.images)).contiguous(memory_format=torch.channels_last)
+    else:  # a frozen tower's patch tokens (B, N, D'), read from the pack: TowerEncoder takes them as they are
+        images = torch.from_numpy(samples.images.astype(np.float32))
     text, mask = pad_features(samples.text)
     grasps, grasp_mask = pad_grasps(samples.grasps)
     return {"image": images, "text": text, "text_mask": mask,

@@ -91,6 +91,18 @@ def weights_digest(folder: Path) -> str:
     raise TowerError(f"{folder}: missing {_missing_weights(folder)}")
 
 
+def folder_identity(spec: str) -> str:
+    """A pretrained tower's kind, folder name and the first 16 hex digits of its weights'
+    sha256: what a checkpoint and a pack record of it (the folder's path may differ between
+    machines, its weights may not). Read from the files alone: nothing is loaded."""
+    kind, folder = parse_spec(spec, IMAGE_KINDS + TEXT_KINDS)
+    if folder is None:
+        raise TowerError(f"{spec!r} is built in: it has no folder to name")
+    if not folder.is_dir():
+        raise TowerError(f"{folder}: no such folder")
+    return f"{kind}:{folder.resolve().name}@{weights_digest(folder)[:16]}"
+
+
 def _read_json(path: Path) -> dict:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
@@ -269,7 +281,7 @@ class ImageTower(nn.Module):
     def identity(self) -> str:
         """Kind, folder name and the weights' sha256: what a checkpoint records of the tower."""
         if not hasattr(self, "_identity"):
-            self._identity = f"{self.kind}:{self.folder.resolve().name}@{weights_digest(self.folder)[:16]}"
+            self._identity = folder_identity(f"{self.kind}:{self.folder}")
         return self._identity
 
     def describe(self) -> dict:
@@ -361,7 +373,7 @@ class TextTower(nn.Module):
         if self.kind == "minilm":
             return self.name
         if not hasattr(self, "_identity"):
-            self._identity = f"{self.kind}:{self.name}@{weights_digest(self.folder)[:16]}"
+            self._identity = folder_identity(f"{self.kind}:{self.folder}")
         return self._identity
 
     def special_tokens(self) -> dict:

@@ -62,17 +62,26 @@ def schedule_of(cfg: TrainConfig) -> NoiseSchedule:
 class Objective(nn.Module):
     """The model and its losses as one forward, so that DDP can wrap it."""
 
-    def __init__(self, model: LLGD, cfg: TrainConfig) -> None:
+    def __init__(self, model: LLGD, cfg: TrainConfig, device_type: str = "cpu") -> None:
         super().__init__()
         self.model = model
         self.cfg = cfg
-        self.bf16 = cfg.bf16 and cpu_has_native_bf16()  # on the CPU only; a GPU trains in float32
+        self.device_type = device_type
+        self.autocast = autocast_dtype(cfg, device_type)
         self.register_buffer("boundaries", torch.tensor(model.schedule.boundaries(cfg.N), dtype=torch.float32), persistent=False)
 
     def forward(self, batch: Batch, target: LLGD | None) -> dict[str, torch.Tensor]:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16 and batch.image.device.type == "cpu"):
+        with torch.autocast(self.device_type, dtype=self.autocast, enabled=self.autocast is not None):
             return objective_losses(self.model, target, batch, self.boundaries, self.cfg.grounding_sigma,
                                    **head_options(self.cfg, self.cfg.grasp_draw))
+
+
+def autocast_dtype(cfg: TrainConfig, device_type: str) -> torch.dtype | None:
+    """The autocast of the forward pass: on a GPU ``gpu_precision``'s; on the CPU bfloat16
+    where ``bf16`` and the CPU computes it natively; else none (float32)."""
+    if device_type == "cuda":
+        return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.gpu_precision)
+    return torch.bfloat16 if cfg.bf16 and cpu_has_native_bf16() else None
 
 
 def head_options(cfg: TrainConfig, grasp_draw: str) -> dict[str, Any]:
@@ -302,22 +311,27 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     folder = Path(cfg.cache_dir) / name
     pack = trainset.Shards(folder)
     log(f"training set: {len(pack)} samples in {len(pack.index['shards'])} shards at {folder}, read by "
-        f"{max(1, cfg.loader_workers)} loader(s) a process; validation: {len(val_samples)} samples")
+        f"{max(1, cfg.loader_workers)} loader(s) a process; validation: {len(val_samples)} samples"
+        + ("; the frozen image tower's patch tokens are packed: it does not run in training" if pack.tokens else ""))
     model = LLGD(cfg.model, schedule_of(cfg), cfg.objective)
     if cfg.init_from and not (resume and (run / CHECKPOINT).exists()):
         log(initialise_from(model, cfg.init_from))
     model = model.to(device, memory_format=torch.channels_last)
     ema = copy.deepcopy(model).eval().requires_grad_(False)  # evaluated and exported
     target = copy.deepcopy(model).eval().requires_grad_(False)  # θ⁻ of L_consistency
-    objective = Objective(model, cfg).to(device)
+    objective = Objective(model, cfg, device.type).to(device)
     net: nn.Module = objective
     if distributed:
         net = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    n_params = sum(p.numel() for p in model.parameters())
-    precision = "bfloat16 autocast" if objective.bf16 and device.type == "cpu" else "float32"
-    log(f"model: {n_params / 1e6:.2f} M trained parameters, objective {cfg.objective}, {world} process(es), {precision}")
-    if cfg.bf16 and device.type == "cpu" and not objective.bf16:
+    trained = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trained, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # float16's range needs the loss scaled (and the step skipped where a gradient overflows)
+    scaler = torch.amp.GradScaler(device.type, enabled=objective.autocast == torch.float16)
+    n_params, n_frozen = sum(p.numel() for p in trained), sum(p.numel() for p in model.parameters() if not p.requires_grad)
+    precision = f"{objective.autocast} autocast".replace("torch.", "") if objective.autocast else "float32"
+    log(f"model: {n_params / 1e6:.2f} M trained parameters" + (f" ({n_frozen / 1e6:.2f} M frozen)" if n_frozen else "")
+        + f", objective {cfg.objective}, {world} process(es), {precision}")
+    if cfg.bf16 and device.type == "cpu" and not objective.autocast:
         log("bf16: this CPU has neither AMX nor AVX512-BF16, and emulated bfloat16 is ~9x slower: training in float32")
 
     step, elapsed_before = 0, 0.0
@@ -328,6 +342,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         ema.load_state_dict(ckpt["ema"])
         target.load_state_dict(ckpt["target"])
         optimizer.load_state_dict(ckpt["optimizer"])
+        if "scaler" in ckpt:  # checkpoints from before the scaler had none
+            scaler.load_state_dict(ckpt["scaler"])
         step, elapsed_before = ckpt["step"], ckpt["elapsed"]
         log(f"resumed from {ckpt_path} at step {step} ({elapsed_before / 60:.1f} min)")
     elif resume:
@@ -347,7 +363,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
 
     def save_checkpoint() -> None:
         torch.save(
-            {"model": model.state_dict(), "ema": ema.state_dict(), "target": target.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+            {"model": model.state_dict(), "ema": ema.state_dict(), "target": target.state_dict(), "optimizer": optimizer.state_dict(),
+             "scaler": scaler.state_dict(), "step": step,
              "elapsed": time.perf_counter() - start, "config": cfg.to_dict()},
             run / (CHECKPOINT + ".tmp"),
         )
@@ -390,9 +407,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: v.item() for k, v in losses.items()})}")
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        optimizer.step()
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)  # the clip sees the true gradients
+        grad_norm = nn.utils.clip_grad_norm_(trained, cfg.grad_clip)
+        scaler.step(optimizer)
+        scaler.update()
         ema_update(ema, model, cfg.ema_decay, step)
         ema_update(target, model, cfg.target_ema_decay)
         step += 1

@@ -14,13 +14,15 @@ to disk in pieces of ``shard_samples`` samples, so that training streams them fr
     part_ids.npy    (n,) int32           into parts.json, the part each prompt names ("" = whole object)
     text.npy        (Σ L, D) float16     the frozen text encoder's token features of each distinct
     text_offsets.npy (p + 1,) int64      prompt, computed once a prompt and shard
+    image_tokens.npy (n, N, D') float16  only in a pack for a frozen pretrained image tower
+                                         (networks.ImageFeatures): its patch tokens of each image
     meta.json       the pack's identity, the shard's sample range and each file's size
 
 ``index.json`` lists the shards with their sample counts and named-part counts; it is
 written last, so a pack without it is unfinished. A shard is written to ``shard-K.tmp/``
 and renamed when complete: an interrupted pack redoes only its unfinished shards. A shard
-whose identity (format, source, input size, encoding, text encoder, shard size) is not the
-pack's, or whose files are not the size its meta.json says, is refused, never read.
+whose identity (format, source, input size, encoding, text encoder, image tower if any,
+shard size) is not the pack's, or whose files are not the size its meta.json says, is refused, never read.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ FORMAT = "llgd-shards/1"
 SHARD_SAMPLES = 1000  # ~49 MB of 128-px images a shard: few enough files at 1M samples
 INDEX = "index.json"
 ARRAYS = ("images", "grasps", "offsets", "anchors", "present", "prompt_ids", "part_ids", "text", "text_offsets")
+TOKENS = "image_tokens"  # the array a pack for a frozen image tower adds
 
 _SOURCE = None  # the dataset being packed: set before the pool forks, read by its workers
 
@@ -56,32 +59,45 @@ class ShardError(Exception):
     """A pack that must not be read: stale (another identity) or half-written."""
 
 
-def _text_suffix(text_encoder: str) -> str:
-    """MiniLM's packs keep the names they always had; another text encoder's features go to
-    a pack of their own (its meta.json's identity still refuses other weights under the same
-    folder), so that switching encoders never meets a "stale" pack."""
-    return "" if text_encoder == "minilm" else "-text-" + hashlib.sha256(text_encoder.encode()).hexdigest()[:8]
+def caches_image_tokens(cfg) -> bool:
+    """Whether ``cfg``'s packs store a frozen pretrained image tower's patch tokens."""
+    from .towers import is_pretrained
+
+    m = cfg.model
+    return cfg.image_feature_cache and is_pretrained(m.encoder) and not m.encoder_train_layers
 
 
-def folder_name(split: str, seed: int, size: int, input_size: int, text_encoder: str = "minilm") -> str:
+def features_tag(cfg) -> str:
+    """What a pack's folder name adds for its features: nothing for MiniLM's text and no
+    image tokens (the names packs always had), else a hash of the text encoder's spec and
+    of the image tower's, so that switching encoders never meets a "stale" pack (its
+    meta.json's identity still refuses other weights under the same folder)."""
+    specs = ([] if cfg.model.text_encoder == "minilm" else [f"text={cfg.model.text_encoder}"]) + (
+        [f"image={cfg.model.encoder}"] if caches_image_tokens(cfg) else [])
+    return "-features-" + hashlib.sha256(" ".join(specs).encode()).hexdigest()[:8] if specs else ""
+
+
+def folder_name(split: str, seed: int, size: int, input_size: int, tag: str = "") -> str:
     """Names everything a synthetic set's packed contents depend on, so that a stale cache
-    is never read."""
+    is never read (``tag``: ``features_tag``)."""
     encoding = ENCODING.name.replace("/", "-")
-    return f"{DATASET_VERSION}-{split}-seed{seed}-n{size}-{input_size}px-{encoding}{_text_suffix(text_encoder)}-shards"
+    return f"{DATASET_VERSION}-{split}-seed{seed}-n{size}-{input_size}px-{encoding}{tag}-shards"
 
 
-def source_folder_name(source: str, identity: str, size: int, input_size: int, text_encoder: str = "minilm") -> str:
+def source_folder_name(source: str, identity: str, size: int, input_size: int, tag: str = "") -> str:
     """The same for a dataset read from disk: ``identity`` names its folders, split and keys
     in order (``model.data.sources``), hashed."""
     encoding = ENCODING.name.replace("/", "-")
     digest = hashlib.sha256(identity.encode()).hexdigest()[:16]
-    return f"{source}-{digest}-n{size}-{input_size}px-{encoding}{_text_suffix(text_encoder)}-shards"
+    return f"{source}-{digest}-n{size}-{input_size}px-{encoding}{tag}-shards"
 
 
-def identity_of(name: str, input_size: int, text_encoder: str, shard_samples: int) -> dict[str, Any]:
+def identity_of(name: str, input_size: int, text_encoder: str, shard_samples: int,
+                image_tower: str | None = None) -> dict[str, Any]:
     """What a shard's contents depend on besides its samples (which ``name`` names)."""
-    return {"format": FORMAT, "name": name, "input_size": input_size, "encoding": ENCODING.name,
-            "text_encoder": text_encoder, "shard_samples": shard_samples}
+    identity = {"format": FORMAT, "name": name, "input_size": input_size, "encoding": ENCODING.name,
+                "text_encoder": text_encoder, "shard_samples": shard_samples}
+    return identity | ({"image_tower": image_tower} if image_tower else {})
 
 
 def _shard_name(k: int) -> str:
@@ -121,13 +137,19 @@ def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], di
     return k, distinct, dict(Counter(part_of_sample)), sum(len(v) for v in vectors)
 
 
-def _finish_shard(tmp: Path, final: Path, distinct: list[str], text_features, meta: dict[str, Any]) -> None:
-    """Add the text features of the shard's prompts, then its meta.json, then rename it
-    into place: the rename is what makes it complete."""
+def _finish_shard(tmp: Path, final: Path, distinct: list[str], text_features, meta: dict[str, Any],
+                  image_features=None) -> None:
+    """Add the text features of the shard's prompts (and the image tower's tokens of its
+    images), then its meta.json, then rename it into place: the rename is what makes it
+    complete."""
     feats = text_features.encode(distinct)
     np.save(tmp / "text.npy", np.concatenate(feats).astype(np.float16))
     np.save(tmp / "text_offsets.npy", np.concatenate([[0], np.cumsum([len(f) for f in feats])]).astype(np.int64))
-    meta = meta | {"files": {a: (tmp / f"{a}.npy").stat().st_size for a in ARRAYS}}
+    arrays = ARRAYS
+    if image_features is not None:
+        np.save(tmp / f"{TOKENS}.npy", image_features.encode(np.load(tmp / "images.npy", mmap_mode="r")))
+        arrays += (TOKENS,)
+    meta = meta | {"files": {a: (tmp / f"{a}.npy").stat().st_size for a in arrays}}
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
     os.replace(tmp, final)
 
@@ -163,13 +185,16 @@ def _checked_meta(shard: Path, identity: dict[str, Any]) -> dict[str, Any]:
 
 
 def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, text_features=None, log=print,
-          shard_samples: int = SHARD_SAMPLES) -> Path:
+          shard_samples: int = SHARD_SAMPLES, image_features=None) -> Path:
     """Read, pack and embed every sample of ``dataset`` (an indexable of ``Sample``s) into
-    shards under ``out_dir/name``. A complete pack is left as it is; an unfinished one goes
-    on from its finished shards (each checked); a stale one is refused (ShardError)."""
+    shards under ``out_dir/name``, with a frozen image tower's tokens where
+    ``image_features`` (``networks.ImageFeatures``) is given. A complete pack is left as it
+    is; an unfinished one goes on from its finished shards (each checked); a stale one is
+    refused (ShardError)."""
     global _SOURCE
     folder = Path(out_dir) / name
-    identity = identity_of(name, input_size, text_features.name, shard_samples)
+    identity = identity_of(name, input_size, text_features.name, shard_samples,
+                           image_features.name if image_features is not None else None)
     if (folder / INDEX).exists():
         index = json.loads((folder / INDEX).read_text())
         if index.get("identity") != identity:
@@ -208,7 +233,8 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
                     start, stop = ranges[k]
                     meta = {"identity": identity, "shard": k, "start": start, "stop": stop, "samples": stop - start,
                             "grasps": grasps, "parts": parts}
-                    _finish_shard(folder / (_shard_name(k) + ".tmp"), folder / _shard_name(k), distinct, text_features, meta)
+                    _finish_shard(folder / (_shard_name(k) + ".tmp"), folder / _shard_name(k), distinct, text_features, meta,
+                                  image_features)
                     _give_back_freed_memory()
                     shards[k] = meta
                     bar.update(stop - start)
@@ -227,9 +253,9 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
 class Shard:
     """One shard's arrays, memory-mapped (the page cache holds what is read, not the process)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, tokens: bool = False) -> None:
         self.path = path
-        for name in ARRAYS:
+        for name in ARRAYS + ((TOKENS,) if tokens else ()):
             setattr(self, name, np.load(path / f"{name}.npy", mmap_mode="r"))
         self.parts: list[str] = json.loads((path / "parts.json").read_text())
 
@@ -247,7 +273,9 @@ class Shard:
 class Samples:
     """Samples read from the shards, in the order asked for."""
 
-    images: np.ndarray  # (B, S, S, 3) uint8
+    # (B, S, S, 3) uint8, or where the pack stores a frozen image tower's patch tokens (what
+    # the model reads instead of the image: TowerEncoder), those, (B, N, D') float16
+    images: np.ndarray
     grasps: list[np.ndarray]  # (K_i, 6) float32 model vectors, all of each sample's
     anchors: np.ndarray  # (B, 2)
     present: np.ndarray  # (B,) bool
@@ -273,6 +301,7 @@ class Shards:
                              "goes on from its finished shards")
         self.index = json.loads((self.folder / INDEX).read_text())
         self.identity = self.index["identity"]
+        self.tokens = "image_tower" in self.identity  # read in place of the images
         counts = [s["samples"] for s in self.index["shards"]]
         self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._open: dict[int, Shard] = {}
@@ -284,7 +313,7 @@ class Shards:
         if k not in self._open:
             path = self.folder / self.index["shards"][k]["name"]
             _checked_meta(path, self.identity)
-            self._open[k] = Shard(path)
+            self._open[k] = Shard(path, self.tokens)
         return self._open[k]
 
     def locate(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -303,8 +332,9 @@ class Shards:
         idx = np.asarray(idx, np.int64)
         if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
             raise IndexError(f"sample indices must lie in 0..{len(self) - 1}")
-        side = self.index["identity"]["input_size"]
-        images = np.empty((len(idx), side, side, 3), np.uint8)
+        side = self.identity["input_size"]
+        images = (np.empty((len(idx), *self.shard(0).image_tokens.shape[1:]), np.float16) if self.tokens
+                  else np.empty((len(idx), side, side, 3), np.uint8))
         grasps: list = [None] * len(idx)
         text: list = [None] * len(idx)
         names: list = [None] * len(idx)
@@ -316,7 +346,7 @@ class Shards:
             where = np.flatnonzero(shard_of == k)
             rows = row_of[where]
             order = np.argsort(rows, kind="stable")  # memmap reads go in file order
-            images[where[order]] = sh.images[rows[order]]
+            images[where[order]] = (sh.image_tokens if self.tokens else sh.images)[rows[order]]
             anchors[where], present[where] = sh.anchors[rows], sh.present[rows]
             shard_prompts = sh.prompts() if prompts else None
             for w, r in zip(where, rows):
@@ -361,20 +391,29 @@ def replay_source(cfg) -> tuple[str, SyntheticDataset]:
     first ``replay_samples`` of ``train_seed``, the same pack the synthetic source makes of
     that many scenes."""
     size = cfg.model.input_size
-    return (folder_name("train", cfg.train_seed, cfg.replay_samples, size, cfg.model.text_encoder),
+    return (folder_name("train", cfg.train_seed, cfg.replay_samples, size, features_tag(cfg)),
             SyntheticDataset("train", cfg.replay_samples, seed=cfg.train_seed))
+
+
+def build_for(cfg, name: str, dataset, text_features, log=print) -> Path:
+    """``build`` with ``cfg``'s pack settings and features (a frozen tower's image tokens
+    where ``caches_image_tokens``)."""
+    from .networks import ImageFeatures
+
+    image_features = ImageFeatures(cfg.model) if caches_image_tokens(cfg) else None
+    return build(Path(cfg.cache_dir), name, dataset, cfg.model.input_size, cfg.data_workers, text_features, log,
+                 cfg.shard_samples, image_features)
 
 
 def pack(cfg, text_features, log=print) -> tuple[Path, Path | None]:
     """Pack ``cfg``'s training set (and its replay set, with ``cfg.replay``) into
     ``cfg.cache_dir``, or go on packing them: (the pack, the replay pack or None)."""
     name, source, _ = training_source(cfg)
-    cache, size = Path(cfg.cache_dir), cfg.model.input_size
-    folder = build(cache, name, source, size, cfg.data_workers, text_features, log, cfg.shard_samples)
+    folder = build_for(cfg, name, source, text_features, log)
     if not cfg.replay:
         return folder, None
     log(f"replay: {cfg.replay:.0%} of every batch from {cfg.replay_samples} synthetic training scenes")
-    return folder, build(cache, *replay_source(cfg), size, cfg.data_workers, text_features, log, cfg.shard_samples)
+    return folder, build_for(cfg, *replay_source(cfg), text_features, log)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -412,7 +451,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     it learns."""
     data, size = cfg.data, cfg.model.input_size
     if data.source == sources.SYNTHETIC:
-        name = folder_name("train", cfg.train_seed, cfg.train_samples, size, cfg.model.text_encoder)
+        name = folder_name("train", cfg.train_seed, cfg.train_samples, size, features_tag(cfg))
         return (name, SyntheticDataset("train", cfg.train_samples, seed=cfg.train_seed),
                 lambda: SyntheticDataset("train", cfg.val_samples, seed=cfg.val_seed))
     train, val = sources.train_and_validation(data)
@@ -426,7 +465,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
         if replayed:
             yield from SyntheticDataset("train", replayed, seed=cfg.val_seed)
 
-    return source_folder_name(data.source, identity, len(train), size, cfg.model.text_encoder), train, validation
+    return source_folder_name(data.source, identity, len(train), size, features_tag(cfg)), train, validation
 
 
 if __name__ == "__main__":

@@ -54,12 +54,19 @@ def test_a_clip_model_trains_exports_with_parity_and_serves_without_torch(tmp_pa
                    f"cache_dir={tmp_path / 'cache'}"]
     _run("-m", "model.train", *[a for kv in keys for a in ("--set", kv)])
     bundle = tmp_path / "bundle"
-    _run("-m", "export", "--checkpoint", str(run / "model.pt"), "--out", str(bundle), "--parity-samples", "8")
+    _run("-m", "export", "--checkpoint", str(run / "model.pt"), "--out", str(bundle), "--parity-samples", "8",
+         "--quantize", "int8", "--int8-samples", "8")
     report = json.loads((tmp_path / "bundle.report.json").read_text())
     assert report["parity"]["passed"], report["parity"]
     manifest = json.loads((bundle / "manifest.json").read_text())
     assert manifest["text"]["kind"] == "clip" and manifest["text"]["encoder"].startswith("clip:clip-tiny@")
     assert manifest["text"]["special_tokens"]["end"]["token"] == "<|endoftext|>"
+    image = manifest["image_encoder"]
+    assert image["kind"] == "clip" and image["name"] == manifest["text"]["encoder"]  # one folder, both towers
+    assert (image["resolution"], image["patch"], image["dim"]) == (IMAGE["image_size"], IMAGE["patch_size"], 32)
+    # the tower is a transformer: its int8 graph quantizes the MatMul weights, as the text graph's
+    assert manifest["int8"]["method"]["encoder.int8.onnx"].startswith("dynamic int8")
+    assert report["int8"]["startup_check_deviation"] is not None
 
     blocker = tmp_path / "no-torch"
     blocker.mkdir()

@@ -112,3 +112,47 @@ def test_the_committed_default_checkpoint_loads_as_before():
     assert model.cfg.text_encoder == "minilm" and model.cfg.text_dim == 0 and model.cfg.encoder == "cnn"
     assert model.encoder.text_proj[0].in_features == 384
     assert "text_encoder" not in record["model_config"]  # written before the key: its default is what it had
+
+
+def test_the_packed_image_tokens_give_the_loss_of_the_live_tower_on_float16_features(folders, tmp_path):
+    """A frozen tower's patch tokens are packed once (image_tokens.npy) and the model reads
+    them in place of the images: the same losses, with the same noise, as the tower run live
+    on the images with its output rounded to float16 as the pack stores it."""
+    from model.networks import LLGD
+    from model.text import TextFeatures
+    from model.train import schedule_of
+    from model.trainset import TOKENS, pack
+
+    keys = TINY + [f"model.encoder=clip:{folders['clip']}", f"cache_dir={tmp_path / 'cache'}"]
+    cached, live = (apply_overrides(TrainConfig(), keys + [f"image_feature_cache={on}"]) for on in ("true", "false"))
+    text = TextFeatures.shared("minilm")
+    tokens_pack, images_pack = Shards(pack(cached, text)[0]), Shards(pack(live, text)[0])
+    assert tokens_pack.folder != images_pack.folder and tokens_pack.identity["image_tower"].startswith("clip:clip@")
+    assert (tokens_pack.folder / "shard-00000" / f"{TOKENS}.npy").exists()
+    assert not (images_pack.folder / "shard-00000" / f"{TOKENS}.npy").exists()
+
+    torch.manual_seed(0)
+    model = LLGD(cached.model, schedule_of(cached)).eval()
+    tower = model.encoder.image.tower
+    rows = range(16)
+    by_tokens, by_images = (to_batch(batch_of(p.read(rows)), torch.device("cpu")) for p in (tokens_pack, images_pack))
+    assert by_tokens.image.shape == (16, tower.grid**2, tower.dim) and by_images.image.dim() == 4
+    with torch.no_grad():  # the packed tokens are the tower's, rounded to float16
+        live_tokens = model.encoder.image.patch_tokens(by_images.image)
+    assert torch.allclose(by_tokens.image, live_tokens.half().float(), rtol=2e-3, atol=1e-4)
+    boundaries = torch.tensor(model.schedule.boundaries(cached.N), dtype=torch.float32)
+
+    def losses(batch):
+        torch.manual_seed(0)
+        with torch.no_grad():
+            return objective_losses(model, model, batch, boundaries, cached.grounding_sigma,
+                                    **head_options(cached, cached.grasp_draw))
+
+    from_cache = losses(by_tokens)
+    rounding = tower.register_forward_hook(lambda module, args, out: out.half().float())
+    try:
+        from_tower = losses(by_images)
+    finally:
+        rounding.remove()
+    for k, v in from_cache.items():
+        assert abs(v.item() - from_tower[k].item()) <= 1e-5 * abs(from_tower[k].item()) + 1e-9, (k, v, from_tower[k])

@@ -25,7 +25,7 @@ from model.predict import Predictor
 from model.text import TextFeatures
 from bench.common import cpu_flags
 from model.networks import LLGD
-from model.train import (WEIGHTS, Objective, cpu_has_native_bf16, ema_update, load_weights, schedule_of,
+from model.train import (WEIGHTS, Objective, autocast_dtype, cpu_has_native_bf16, ema_update, load_weights, schedule_of,
                          train, tune_time_points)
 
 TINY = [
@@ -101,9 +101,18 @@ def test_bf16_autocast_only_where_the_cpu_computes_bfloat16_natively(tmp_path):
     native = bool({"amx_bf16", "avx512_bf16"} & set(cpu_flags()))
     assert cpu_has_native_bf16() == native
     cfg = tiny_config(tmp_path, "bf16=true")
-    assert Objective(LLGD(cfg.model, schedule_of(cfg)), cfg).bf16 == native
+    assert Objective(LLGD(cfg.model, schedule_of(cfg)), cfg).autocast == (torch.bfloat16 if native else None)
     cfg = tiny_config(tmp_path, "bf16=false")
-    assert not Objective(LLGD(cfg.model, schedule_of(cfg)), cfg).bf16
+    assert Objective(LLGD(cfg.model, schedule_of(cfg)), cfg).autocast is None
+
+
+def test_a_gpu_autocasts_as_gpu_precision_says_and_the_cpu_as_bf16_does(tmp_path):
+    # the choice only: no GPU runs here (docs/model.md says what was run where)
+    for precision, dtype in (("bf16", torch.bfloat16), ("fp16", torch.float16), ("float32", None)):
+        cfg = tiny_config(tmp_path, f"gpu_precision={precision}", "bf16=false")
+        assert autocast_dtype(cfg, "cuda") == dtype and autocast_dtype(cfg, "cpu") is None
+    with pytest.raises(ValueError, match="gpu_precision must be one of bf16, fp16, float32"):
+        tiny_config(tmp_path, "gpu_precision=fp8").checked()
 
 
 def test_ema_update():
