@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .common import cpu_model
+
 TEXT_TOKENS = 16  # a grasp prompt's length in tokens, with its special tokens
 
 
@@ -204,8 +206,7 @@ def main(argv: list[str] | None = None) -> None:
             print("training with the CLIP ViT-B/16 vision tower, cached and live ...", flush=True)
             training = training_rates(Path(work), args.train_steps, args.batch_size)
             training["flops"] = training_flops(Path(work) / "clip-b16-vision")
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "unknown CPU")
+    cpu = cpu_model()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"cpu": cpu, "threads": torch.get_num_threads(), "repeats": args.repeats,
                                     "rows": rows, "training": training}, indent=1))
