@@ -86,7 +86,8 @@ def _valid_as_sent(case, components: dict) -> bool:
     server could refuse it: form encoding writes a list of no items as no part and of one
     item as that item (schemathesis' negative ``steps: []`` arrives as no steps), and
     schemathesis' negation of the body's ``if``/``then``/``else`` (the sampler's bound on
-    steps) can drop a field that only the ``if`` names. The body is checked as sent against
+    steps) can drop a field that only the ``if`` names, and a null part is sent as the text
+    ``null`` (a prompt the server rightly takes). The body is checked as sent against
     the document's own schema."""
     import jsonschema_rs
 
@@ -94,9 +95,10 @@ def _valid_as_sent(case, components: dict) -> bool:
     if not isinstance(body, dict):
         return False
     name = "GraspMultipart" if case.media_type == "multipart/form-data" else "GraspJSON"
-    if name == "GraspMultipart":  # every part is text on the wire, an object or list as its JSON
-        body = {k: (v[0] if len(v) == 1 else None) if isinstance(v, list) else v for k, v in body.items()}
-        body = {k: ("" if k == "image" else _as_text(v)) for k, v in body.items() if v is not None}  # image: format binary
+    if name == "GraspMultipart":  # every part is text on the wire, an object, list or null as its JSON
+        absent = object()  # a list of no items (or of several: parts the server reads one of) is no field
+        body = {k: (v[0] if len(v) == 1 else absent) if isinstance(v, list) else v for k, v in body.items()}
+        body = {k: ("" if k == "image" else _as_text(v)) for k, v in body.items() if v is not absent}  # image: format binary
         # the integers' text is read as the integer it spells (service/bodies.py)
         body = {k: int(v.strip().split(".")[0]) if k in ("steps", "num_grasps", "seed")
                 and re.fullmatch(r"\s*[+-]?[0-9]{1,40}(\.0*)?\s*", v) else v for k, v in body.items()}
