@@ -108,7 +108,10 @@ def export_graphs(model: LLGD, text: TextTower, out: Path) -> None:
     ids = torch.tensor([e.ids for e in encs])
     mask = torch.tensor([e.attention_mask for e in encs])
     tokens = {0: "batch", 1: "tokens"}
-    _export(text, (ids, mask), GRAPHS["text"], out, {"input_ids": tokens, "attention_mask": tokens, "text_features": tokens})
+    # MiniLM exported as model.text.TextEncoder itself, as before the towers: the same names,
+    # so the same bytes as every earlier bundle (docs/export.md, "The same bytes from every build")
+    graph = text.model if text.kind == "minilm" else text
+    _export(graph, (ids, mask), GRAPHS["text"], out, {"input_ids": tokens, "attention_mask": tokens, "text_features": tokens})
     _export(EncoderGraph(model), (image, text(ids, mask), mask), GRAPHS["encoder"], out, {
         "image": {0: "batch"}, "text_features": tokens, "attention_mask": tokens, "condition": {0: "batch"},
         "presence": {0: "batch"}, "consistency_condition": {0: "batch"}, "score_condition": {0: "batch"},
