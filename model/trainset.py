@@ -84,12 +84,21 @@ def folder_name(split: str, seed: int, size: int, input_size: int, tag: str = ""
     return f"{DATASET_VERSION}-{split}-seed{seed}-n{size}-{input_size}px-{encoding}{tag}-shards"
 
 
-def source_folder_name(source: str, identity: str, size: int, input_size: int, tag: str = "") -> str:
-    """The same for a dataset read from disk: ``identity`` names its folders, split and keys
-    in order (``model.data.sources``), hashed."""
+def source_folder_name(source: str, digest: str, size: int, input_size: int, tag: str = "") -> str:
+    """The same for a dataset read from disk: ``digest`` (``source_digest``) names its
+    folders, split and keys in order."""
     encoding = ENCODING.name.replace("/", "-")
-    digest = hashlib.sha256(identity.encode()).hexdigest()[:16]
-    return f"{source}-{digest}-n{size}-{input_size}px-{encoding}{tag}-shards"
+    return f"{source}-{digest[:16]}-n{size}-{input_size}px-{encoding}{tag}-shards"
+
+
+def source_digest(folders: dict[str, Any], keys: Iterable[str]) -> str:
+    """sha256 of ``json.dumps({"data": folders, "keys": [*keys]}, sort_keys=True)``, fed a
+    key at a time: a million keys are never one list and one string (~0.2 GB)."""
+    h = hashlib.sha256(('{"data": ' + json.dumps(folders, sort_keys=True) + ', "keys": [').encode())
+    for i, key in enumerate(keys):
+        h.update(((", " if i else "") + json.dumps(key)).encode())
+    h.update(b"]}")
+    return h.hexdigest()
 
 
 def identity_of(name: str, input_size: int, text_encoder: str, shard_samples: int,
@@ -165,6 +174,18 @@ def _give_back_freed_memory() -> None:
         pass
 
 
+def _large_blocks_from_mmap() -> None:
+    """Have glibc serve blocks of 1 MiB and more (the text encoder's activations) by mmap,
+    given back whole when freed. By default glibc raises that threshold each time such a
+    block is freed, up to 32 MiB, and then serves them from its heap, where they fragment:
+    the packer's peak then grew with the number of shards (by 41 to 53 MiB from 5 to 45,
+    bench/shards_scale.py). Elsewhere than glibc there is nothing to set."""
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
 def _checked_meta(shard: Path, identity: dict[str, Any]) -> dict[str, Any]:
     """A finished shard's meta.json, after checking that it belongs to this pack and that
     its files are whole; else a ShardError that says what to do."""
@@ -227,6 +248,7 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
         bar = tqdm(total=size, initial=size - sum(stop - start for _, start, stop, _, _ in jobs), unit="sample",
                    desc="packing", file=sys.stderr, mininterval=1 if sys.stderr.isatty() else 30)
         _SOURCE = dataset
+        _large_blocks_from_mmap()
         try:
             with get_context("fork").Pool(workers) as pool:
                 for k, distinct, parts, grasps in pool.imap_unordered(_pack_shard, jobs):
@@ -457,7 +479,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     train, val = sources.train_and_validation(data)
     folders = {k: str(Path(v).resolve()) if v and k in ("root", "annotations_root", "splits_dir") else v
                for k, v in data.to_dict().items()}
-    identity = json.dumps({"data": folders, "keys": train.keys}, sort_keys=True)
+    digest = source_digest(folders, train.iter_keys())
     replayed = min(cfg.val_samples, round(len(val) * cfg.replay / (1 - cfg.replay)))
 
     def validation():
@@ -465,7 +487,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
         if replayed:
             yield from SyntheticDataset("train", replayed, seed=cfg.val_seed)
 
-    return source_folder_name(data.source, identity, len(train), size, features_tag(cfg)), train, validation
+    return source_folder_name(data.source, digest, len(train), size, features_tag(cfg)), train, validation
 
 
 if __name__ == "__main__":

@@ -340,11 +340,12 @@ class _Index:
 
     def keys(self) -> list[str]:
         """Each sample's split key, without building its paths."""
-        out = []
+        return list(self.iter_keys())
+
+    def iter_keys(self):
         for stem in self.stems:
             image_id, object_id, _ = _parse_stem(stem.decode(), self.version)
-            out.append(_key(image_id, object_id))
-        return out
+            yield _key(image_id, object_id)
 
 
 # --------------------------------------------------------------------------- dataset
@@ -514,6 +515,9 @@ class GraspAnythingDataset(Reader):
     @property
     def keys(self) -> list[str]:
         return self._items.keys()
+
+    def iter_keys(self):
+        return self._items.iter_keys()
 
     def _sample(self, item: _Item) -> Sample:
         # Keys (Reader.keys): the split key of each sample, in index order (repeated for v2 parts).

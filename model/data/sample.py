@@ -71,6 +71,10 @@ class Reader:
         """The split key of each sample, in index order (repeated where a key has several samples)."""
         return [it.key for it in self._items]
 
+    def iter_keys(self) -> Iterator[str]:
+        """``keys`` one at a time (a reader with a million samples makes them as asked)."""
+        return iter(self.keys)
+
     def __getitem__(self, index: int) -> Sample:
         n = len(self._items)
         if not -n <= index < n:

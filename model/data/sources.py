@@ -142,6 +142,13 @@ class Subset:
         keys = self.reader.keys
         return [keys[i] for i in self.indices]
 
+    def iter_keys(self):
+        """The keys in order, one at a time (the indices ascend, as train_and_validation
+        makes them): no list of them."""
+        want = np.zeros(len(self.reader), bool)
+        want[self.indices] = True
+        return (k for k, w in zip(self.reader.iter_keys(), want) if w)
+
     def __len__(self) -> int:
         return len(self.indices)
 
@@ -164,13 +171,13 @@ def train_and_validation(data: DataConfig) -> tuple[Subset, Subset]:
     :func:`validation_keys`; either way they are left out of training."""
     source = SOURCES[located(data).source]
     reader = source.open(data, "all" if data.train == "all" else source.train_split)
-    keys = reader.keys
     if data.val_split:
         val_reader = source.open(data, data.val_split)
         held = set(val_reader.keys)
         val = Subset(val_reader, range(len(val_reader)))
-        train = Subset(reader, [i for i, k in enumerate(keys) if k not in held])
+        train = Subset(reader, np.flatnonzero(np.fromiter((k not in held for k in reader.iter_keys()), bool, len(reader))))
     else:
+        keys = reader.keys
         held = validation_keys(keys)
         val = Subset(reader, [i for i, k in enumerate(keys) if k in held])
         train = Subset(reader, [i for i, k in enumerate(keys) if k not in held])

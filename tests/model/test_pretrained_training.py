@@ -91,7 +91,7 @@ def test_a_tower_needs_the_input_size_of_its_resolution_and_a_folder(folders, tm
     with pytest.raises(ValueError, match="input_size must be .*32"):
         train(cfg)
     missing = tmp_path / "no-such-clip"
-    cfg = apply_overrides(TrainConfig(), TINY + [f"model.encoder=clip:{missing}", f"run_dir={tmp_path / 'run2'}"])
+    cfg = apply_overrides(TrainConfig(), TINY + [f"model.encoder=clip:{missing}", f"run_dir={tmp_path / 'run2'}", f"cache_dir={tmp_path / 'cache'}"])
     with pytest.raises(TowerError, match=f"{missing}: no such folder") as e:
         train(cfg)
     assert "\n" not in str(e.value)

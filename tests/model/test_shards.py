@@ -223,3 +223,17 @@ def test_a_replay_share_of_every_batch_comes_from_the_replay_pack(whole, tmp_pat
     assert seen == set(range(30))
     with pytest.raises(ValueError, match="leaves no sample"):
         ShardStream(whole, 10, 0.0, [0], replay=replay, replay_share=0.99)
+
+
+def test_a_source_pack_is_named_by_its_keys_fed_one_at_a_time_as_by_their_list():
+    """``source_digest`` hashes the keys as they stream; its digest is that of the JSON of
+    the whole list (what named the packs before), so a pack made before is still found."""
+    import hashlib
+    import json
+
+    from model.trainset import source_digest
+
+    folders = {"root": "/data/ga", "source": "grasp-anything++", "splits_dir": None}
+    for keys in ([], ["a_1"], ["a_1", "b_2", 'q"uote_3', "ünï_4"]):
+        whole = hashlib.sha256(json.dumps({"data": folders, "keys": keys}, sort_keys=True).encode()).hexdigest()
+        assert source_digest(folders, iter(keys)) == whole
