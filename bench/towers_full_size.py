@@ -6,7 +6,7 @@ quantization, as the bundle's text graph), and the latency at batch 1 of torch a
 Runtime in float32 and int8 on this CPU (median of ``--repeats``). Random weights cost what
 trained ones cost: the numbers are the sizes', not the values'.
 
-    .venv/bin/python -m bench.towers_full_size                 # ~5 minutes on 2 cores
+    .venv/bin/python -m bench.towers_full_size                 # ~10 minutes on 2 cores, the training included
     .venv/bin/python -m bench.towers_full_size --repeats 5 --only bert-base
 
 Then training: model.train's steps a second with the random-weight CLIP ViT-B/16 vision
