@@ -26,12 +26,10 @@ import tempfile
 import types
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
-from core.encoding import normalise_images
-from model.pipeline import PAD_VALUE, RESIZE_MODE, model_image
+from model.pipeline import PAD_VALUE, RESIZE_MODE
 
 IMAGE_KINDS = ("cnn", "vit", "clip", "hf")
 TEXT_KINDS = ("minilm", "clip", "bert")
@@ -432,13 +430,3 @@ def _clip_tokenizer_json(folder: Path) -> Path:
         tok.backend_tokenizer.save(str(part))
         os.replace(part, path)  # atomic: a process beside this one reads a whole file or none
     return path
-
-
-def tower_input(image: np.ndarray, tower: ImageTower) -> np.ndarray:
-    """One (H, W, 3) uint8 RGB image -> the tower's (1, 3, R, R) float32 input: letterboxed
-    to its resolution on grey (never centre-cropped: a crop would cut off grasps near the
-    borders) and normalised with its own mean and std. The letterbox is the pipeline's, so
-    grasps map with ``model.pipeline.transform_for(image, tower.resolution)``."""
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"expected one (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
-    return normalise_images(model_image(image, tower.resolution)[None], tower.mean, tower.std)

@@ -179,7 +179,11 @@ def _large_blocks_from_mmap() -> None:
     given back whole when freed. By default glibc raises that threshold each time such a
     block is freed, up to 32 MiB, and then serves them from its heap, where they fragment:
     the packer's peak then grew with the number of shards (by 41 to 53 MiB from 5 to 45,
-    bench/shards_scale.py). Elsewhere than glibc there is nothing to set."""
+    bench/shards_scale.py). Set for the packer's own process (``main``) only: the setting
+    lasts for the process, and a trainer under it ran 30-75 % slower a step (1.45-1.93
+    against 1.08-1.11 s, the default configuration), so model.train, which packs in its
+    own process where the pack is missing, keeps glibc's default. Elsewhere than glibc
+    there is nothing to set."""
     try:
         ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD
     except (OSError, AttributeError):
@@ -248,7 +252,6 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
         bar = tqdm(total=size, initial=size - sum(stop - start for _, start, stop, _, _ in jobs), unit="sample",
                    desc="packing", file=sys.stderr, mininterval=1 if sys.stderr.isatty() else 30)
         _SOURCE = dataset
-        _large_blocks_from_mmap()
         try:
             with get_context("fork").Pool(workers) as pool:
                 for k, distinct, parts, grasps in pool.imap_unordered(_pack_shard, jobs):
@@ -455,6 +458,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(args.config, args.set)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     log(f"data: {describe(cfg.data)}")
+    _large_blocks_from_mmap()  # set before packing: the forked workers inherit it
     for folder in filter(None, pack(cfg, TextFeatures(spec=cfg.model.text_encoder), log)):
         print(folder)
 

@@ -94,7 +94,7 @@ def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | N
     of one's own (``<split>.txt``, else the shipped file's name, one key a line). Readers keep
     this order, so a list written in a generator's index order is read back in it. Read
     each time, not cached, and kept as arrays: the full train list is a million keys (~0.3 GB
-    as a dict, ~40 MB as arrays), which a reader needs only while it builds its index."""
+    as a dict, ~90 MB as arrays), which a reader needs only while it builds its index."""
     names = _SPLITS[_check_version(version)]
     filename, want_test = names.get(split, (f"{split}.txt", None))
     if splits_dir:
@@ -445,7 +445,7 @@ class GraspAnythingDataset(Reader):
         label_dir, text_dir, mask_dir = folders["labels"], folders["text"], folders["masks"]
         # One listing per folder; membership tests on sorted hashes replace per-file stat
         # calls. Nothing here holds a Python object a sample: at a million samples the label
-        # stems are ~70 MB, the other listings and the split list 8 bytes a name each.
+        # stems and the split list's keys are ~70 MB each, the other listings 8 MB each.
         label_stems = np.sort(_bytes_array(n[:-3] for n in _names(label_dir) if n.endswith(".pt")))  # by name
         images, texts, masks = NameSet(_names(self.root / "image")), NameSet(_names(text_dir)), NameSet(_names(mask_dir))
 

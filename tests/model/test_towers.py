@@ -20,11 +20,10 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # the tests are not a package
-from tower_fixtures import PROMPTS, write_tiny_bert, write_tiny_clip, write_tiny_dinov2, write_tiny_vit  # noqa: E402
+from tower_fixtures import IMAGE, PROMPTS, write_tiny_bert, write_tiny_clip, write_tiny_dinov2, write_tiny_vit  # noqa: E402
 
 from model.towers import (  # noqa: E402
     IMAGE_KINDS, IMAGENET_MEAN, IMAGENET_STD, TEXT_KINDS, ImageTower, TextTower, TowerError, is_pretrained, parse_spec,
-    tower_input,
 )
 
 LONG = "grasp the red mug by its handle and then " * 12  # longer than every max_length
@@ -159,13 +158,22 @@ def test_image_describe_is_json_for_the_manifest(folders):
     assert str(folders["dinov2_reg"].parent) not in json.dumps(desc)  # the folder's name, not its path
 
 
-def test_tower_input_letterboxes_and_never_crops(folders):
-    tower = ImageTower(f"clip:{folders['clip']}")
+def test_a_tower_reads_the_pipeline_letterbox_in_its_own_normalisation(folders):
+    """What the model feeds a tower: the pipeline's letterboxed, normalised image (never
+    centre-cropped: a crop would cut off grasps near the borders), taken to the tower's own
+    mean and std by TowerEncoder's per-channel affine map."""
+    import torch
+
+    from model.networks import ModelConfig, TowerEncoder
+    from model.pipeline import model_image, normalise
+
+    enc = TowerEncoder(ModelConfig(input_size=IMAGE["image_size"], encoder=f"clip:{folders['clip']}", dim=32))
+    tower = enc.tower
     image = np.zeros((32, 64, 3), np.uint8)  # 64 wide, 32 high
     image[:] = (0, 255, 0)
     image[:, :8] = (255, 0, 0)  # the left and right borders: a crop would cut them off
     image[:, -8:] = (0, 0, 255)
-    x = tower_input(image, tower)
+    x = (torch.from_numpy(normalise(model_image(image, tower.resolution)[None])) * enc.scale + enc.shift).numpy()
     assert x.shape == (1, 3, 32, 32) and x.dtype == np.float32
     mean, std = np.array(tower.mean, np.float32), np.array(tower.std, np.float32)
 
@@ -179,8 +187,6 @@ def test_tower_input_letterboxes_and_never_crops(folders):
     np.testing.assert_allclose(x[0, :, 8:24, 0], np.broadcast_to(norm((255, 0, 0)), (3, 16)), atol=1e-5)
     np.testing.assert_allclose(x[0, :, 8:24, 31], np.broadcast_to(norm((0, 0, 255)), (3, 16)), atol=1e-5)
     np.testing.assert_allclose(x[0, :, 8:24, 16], np.broadcast_to(norm((0, 255, 0)), (3, 16)), atol=1e-5)
-    with pytest.raises(ValueError):
-        tower_input(image.astype(np.float32), tower)
 
 
 # --- text towers -------------------------------------------------------------------------
