@@ -114,6 +114,30 @@ def test_the_committed_default_checkpoint_loads_as_before():
     assert "text_encoder" not in record["model_config"]  # written before the key: its default is what it had
 
 
+@pytest.mark.slow
+def test_the_committed_default_checkpoint_evaluates_as_before():
+    """Its 3-step success on both fixed test splits (seed 0), as model.evaluate scores it,
+    against the models/default/evaluation.json written when it was trained, before the
+    towers. On the AVX2 EPYC this reproduces exactly; the margin of 3 scenes lets another
+    CPU's float kernels flip a borderline scene, where changes to the model's path move more
+    (on test_seen: the third time point 900 -> 702, 9 scenes; the images shifted 2 px, 42)."""
+    from model.evaluate import _successes, test_sets
+
+    folder = Path(__file__).parents[2] / "models" / "default"
+    recorded = {r["split"]: r for r in json.loads((folder / "evaluation.json").read_text())["rows"]
+                if r["sampler"] == "consistency" and r["steps"] == 3}
+    model, time_points, record = load_weights(folder / WEIGHTS)
+    predictor = Predictor(model, None, time_points)
+    data = TrainConfig.from_dict(record["train_config"]).data  # its own source, as model.evaluate reads it
+    splits = test_sets(data, None, model.cfg.input_size, log=lambda *_: None)
+    assert set(splits) == set(recorded) == {"test_seen", "test_unseen"}
+    for split, (samples, _, _) in splits.items():
+        present = [s for s in samples if s.present]
+        flags = _successes(predictor, present, "consistency", 3, seed=0)
+        assert len(flags) == recorded[split]["n"]
+        assert abs(sum(flags) - recorded[split]["success"] * len(flags)) <= 3, (split, sum(flags) / len(flags))
+
+
 def test_the_packed_image_tokens_give_the_loss_of_the_live_tower_on_float16_features(folders, tmp_path):
     """A frozen tower's patch tokens are packed once (image_tokens.npy) and the model reads
     them in place of the images: the same losses, with the same noise, as the tower run live
