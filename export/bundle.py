@@ -38,7 +38,7 @@ import numpy as np
 
 from core.manifest import FORMAT_VERSION, Encoding, Graph, ImageEncoder, Int8, Manifest, Preprocess, Schedule, Text, sha256_of
 from model import pipeline
-from model.networks import LLGD
+from model.networks import LLGD, with_frozen_weights
 from model.towers import TextTower
 
 OPSET = 17
@@ -79,7 +79,9 @@ GRAPHS = {
 
 def _export(module: nn.Module, args: tuple, graph: Graph, out: Path, dynamic: dict) -> None:
     dynamic = {k: v for k, v in dynamic.items() if k in graph.inputs + graph.outputs}
-    with warnings.catch_warnings():  # the tracer's notes on shapes it records as constants
+    # a tower's frozen weights as initializers (what int8 quantizes); the tracer's notes on
+    # the shapes it records as constants silenced
+    with with_frozen_weights(module), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
             module.eval(), args, str(out / graph.file), input_names=graph.inputs, output_names=graph.outputs,

@@ -23,6 +23,7 @@ centre, so that a call at a small t sees where its hypothesis lies).
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -208,6 +209,7 @@ class TowerEncoder(nn.Module):
         # ViT-B/16 tower is 344 MB, three times in a training checkpoint), which a record
         # names by their sha256 (``identity``, checked by model.train.load_weights).
         self.frozen = {k for k, p in self.named_parameters() if k.startswith("tower.") and not p.requires_grad}
+        self.drops_frozen = True  # False within ``with_frozen_weights``
         self.register_state_dict_post_hook(_drop_frozen)
         self.register_load_state_dict_pre_hook(_keep_frozen)
 
@@ -256,8 +258,26 @@ class ImageFeatures:
 
 
 def _drop_frozen(module: TowerEncoder, state_dict, prefix: str, local_metadata) -> None:
+    if not module.drops_frozen:
+        return
     for k in module.frozen:
         state_dict.pop(prefix + k, None)
+
+
+@contextmanager
+def with_frozen_weights(module: nn.Module):
+    """Within the block, ``module.state_dict()`` holds its towers' frozen weights too. The
+    ONNX exporter needs them there: it makes initializers of the state dict's tensors and
+    Constant nodes of the rest, and int8's dynamic quantizer quantizes initializers only (a
+    CLIP ViT-B/16 encoder graph stayed 345 of 351 MB without this)."""
+    towers = [m for m in module.modules() if isinstance(m, TowerEncoder)]
+    for tower in towers:
+        tower.drops_frozen = False
+    try:
+        yield
+    finally:
+        for tower in towers:
+            tower.drops_frozen = True
 
 
 def _keep_frozen(module: TowerEncoder, state_dict, prefix: str, *args) -> None:

@@ -14,9 +14,10 @@ import textwrap
 from pathlib import Path
 
 import httpx
+import onnx
 
 sys.path.insert(0, str(Path(__file__).parent / "model"))  # the tests are not a package
-from tower_fixtures import IMAGE, write_tiny_clip  # noqa: E402
+from tower_fixtures import IMAGE, SMALL, write_tiny_clip  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location("llgd_service_live", Path(__file__).parent / "service" / "live.py")
 live = sys.modules.setdefault("llgd_service_live", importlib.util.module_from_spec(_spec))
@@ -66,6 +67,11 @@ def test_a_clip_model_trains_exports_with_parity_and_serves_without_torch(tmp_pa
     assert (image["resolution"], image["patch"], image["dim"]) == (IMAGE["image_size"], IMAGE["patch_size"], 32)
     # the tower is a transformer: its int8 graph quantizes the MatMul weights, as the text graph's
     assert manifest["int8"]["method"]["encoder.int8.onnx"].startswith("dynamic int8")
+    # and it does: the frozen tower's weights are the graph's initializers, not Constant
+    # nodes (which the quantizer leaves in float32): six MatMuls a layer (q, k, v, out, fc1, fc2)
+    int8 = onnx.load(str(bundle / "encoder.int8.onnx"))
+    quantized = [n.name for n in int8.graph.node if n.op_type == "MatMulInteger" and "/tower/" in n.name]
+    assert len(quantized) == 6 * SMALL["num_hidden_layers"], quantized
     assert report["int8"]["startup_check_deviation"] is not None
 
     blocker = tmp_path / "no-torch"
