@@ -6,14 +6,18 @@ quantization, as the bundle's text graph), and the latency at batch 1 of torch a
 Runtime in float32 and int8 on this CPU (median of ``--repeats``). Random weights cost what
 trained ones cost: the numbers are the sizes', not the values'.
 
-    .venv/bin/python -m bench.towers_full_size                 # ~10 minutes on 2 cores, the training included
-    .venv/bin/python -m bench.towers_full_size --repeats 5 --only bert-base
+    .venv/bin/python -m bench.towers_full_size                 # ~15 minutes on 2 cores, training and bundle included
+    .venv/bin/python -m bench.towers_full_size --repeats 5 --only bert-base --train-steps 0 --bundle-requests 0
 
 Then training: model.train's steps a second with the random-weight CLIP ViT-B/16 vision
 tower frozen as ``model.encoder`` (224 px, the default fusion and heads, MiniLM's prompt
 features as always precomputed), run live on every batch (``image_feature_cache=false``)
 and reading its packed patch tokens (the default), with the bytes the pack stores per image
 and the packer's rate with the tower (``--train-steps 0`` leaves this out).
+
+Then a whole bundle of the paper's pairing, the random CLIP ViT-B/16 as both towers: trained
+two steps, exported with int8, served by a real ``python -m service`` (``clip_bundle``;
+``--bundle-requests 0`` leaves this out).
 
 Prints the tables and writes them to ``--out`` (bench/results/towers_full_size.json).
 """
@@ -145,6 +149,99 @@ def training_rates(work: Path, steps: int, batch: int) -> dict:
     return rows
 
 
+def write_full_clip(folder: Path) -> Path:
+    """A random-weight CLIP ViT-B/16 (openai/clip-vit-base-patch16's configuration: both
+    towers in one folder, as the hub's) with the tests' small CLIP tokenizer (the same
+    pipeline; its few hundred tokens are ids the 49,408-row embedding holds) and CLIP's
+    preprocessing at 224 px."""
+    import sys
+
+    from transformers import CLIPConfig, CLIPModel
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "tests" / "model"))
+    from tower_fixtures import CLIP_MAX_POSITIONS, CLIP_MEAN, CLIP_SPECIALS, CLIP_STD, clip_tokenizer
+
+    tok = clip_tokenizer()
+    bos, eos = (tok.token_to_id(t) for t in CLIP_SPECIALS)
+    torch.manual_seed(0)
+    config = CLIPConfig(text_config={"bos_token_id": bos, "eos_token_id": eos, "pad_token_id": eos},
+                        vision_config={"patch_size": 16}, attn_implementation="eager")
+    CLIPModel(config).save_pretrained(str(folder))
+    tok.save(str(folder / "tokenizer.json"))
+    (folder / "tokenizer_config.json").write_text(json.dumps(
+        {"tokenizer_class": "CLIPTokenizer", "model_max_length": CLIP_MAX_POSITIONS}))
+    (folder / "preprocessor_config.json").write_text(json.dumps(
+        {"image_mean": CLIP_MEAN, "image_std": CLIP_STD, "size": {"shortest_edge": 224},
+         "crop_size": {"height": 224, "width": 224}}))
+    return folder
+
+
+def _rss_mib(pid: int) -> float:
+    """VmRSS of a process and its descendants, MiB."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            status = Path(f"/proc/{p}/status").read_text()
+            todo += [int(c) for t in Path(f"/proc/{p}/task").iterdir() for c in (t / "children").read_text().split()]
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        total += next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:"))
+    return round(total / 1024, 1)
+
+
+# The service's default shares the cores out among the requests that may compute at once (2
+# at once: 1 ONNX Runtime thread each on 2 cores); a lone client's latency is the other row's.
+SERVICE_SETTINGS = {"default settings": {}, "one request at a time": {"max_concurrency": 1}}
+
+
+def clip_bundle(work: Path, requests: int) -> dict:
+    """The paper's pairing as a whole bundle: the full-size random CLIP ViT-B/16 as both
+    towers, trained two cached steps with the default fusion and heads, exported by
+    ``python -m export --quantize int8`` (its parity and int8 checks), then served by a
+    real ``python -m service`` in float32 and in int8, with SERVICE_SETTINGS: the bundle's files and their sizes,
+    the export's minutes, the service's resident memory once ready, and /grasp's latency
+    (640x480 JPEG, 3 steps, a seen and a new prompt; bench.http_latency's measure)."""
+    import subprocess
+    import sys
+
+    from model.config import TrainConfig, apply_overrides
+    from model.train import train
+
+    from .common import scene, service
+    from .http_latency import measure
+
+    folder = write_full_clip(work / "clip-b16")
+    cfg = apply_overrides(TrainConfig(), [
+        f"model.encoder=clip:{folder}", f"model.text_encoder=clip:{folder}", "model.input_size=224",
+        "train_samples=64", "val_samples=8", "batch_size=32", "max_steps=2", "log_every=1", "warmup_steps=1",
+        "eval_every_minutes=1000", "tune_steps=3", "bf16=false", f"run_dir={work / 'clip-run'}",
+        f"cache_dir={work / 'clip-cache'}"])
+    weights = train(cfg)
+    bundle = work / "clip-bundle"
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "export", "--checkpoint", str(weights), "--out", str(bundle),
+                    "--parity-samples", "8", "--quantize", "int8", "--int8-samples", "8"], check=True,
+                   cwd=Path(__file__).parents[1])
+    export_min = round((time.perf_counter() - start) / 60, 1)
+    files = {p.name: p.stat().st_size for p in sorted(bundle.iterdir())}
+    int8_only = {"encoder.int8.onnx", "text.int8.onnx", "int8_check.npz"}
+    _, jpeg, prompt = scene()
+    served = {}
+    for precision in ("float32", "int8"):
+        for label, settings in SERVICE_SETTINGS.items():
+            with service(bundle, precision=precision, **settings) as server:
+                row = served[f"{precision}, {label}"] = {"rss_mib_ready": _rss_mib(server.process.pid)}
+                for fresh in (False, True):
+                    got = measure(server.url, jpeg, prompt, 3, requests, 3, fresh)
+                    row["new" if fresh else "seen"] = {k: got[k] for k in ("p50", "p90", "server_p50")}
+                row["rss_mib_after"] = _rss_mib(server.process.pid)
+    return {"files": files, "total_mb": round(sum(files.values()) / 1e6, 1),
+            "float32_only_mb": round(sum(v for k, v in files.items() if k not in int8_only and ".int8." not in k) / 1e6, 1),
+            "export_minutes": export_min, "requests": requests, "served": served,
+            "parity": json.loads((work / "clip-bundle.report.json").read_text()).get("parity", {}).get("passed")}
+
+
 # The paper's configuration (CLIP ViT-B/16 towers, an ALBEF fusion at BERT-base's width and
 # depth, the two heads) and a smaller one for a CPU: docs/model.md's recipe
 CONFIGS = {
@@ -193,9 +290,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--only", action="append", help="measure only these towers (repeatable)")
     parser.add_argument("--train-steps", type=int, default=20, help="cached training steps (live: a fifth); 0: none")
     parser.add_argument("--batch-size", type=int, default=32, help="training batch")
+    parser.add_argument("--bundle-requests", type=int, default=20,
+                        help="timed /grasp requests a row of the full-size CLIP bundle; 0: no bundle")
     parser.add_argument("--out", type=Path, default=Path("bench/results/towers_full_size.json"))
     args = parser.parse_args(argv)
-    rows, training = {}, None
+    rows, training, bundle = {}, None, None
     with tempfile.TemporaryDirectory() as work:
         for name, (build, role) in towers().items():
             if args.only and name not in args.only:
@@ -206,10 +305,14 @@ def main(argv: list[str] | None = None) -> None:
             print("training with the CLIP ViT-B/16 vision tower, cached and live ...", flush=True)
             training = training_rates(Path(work), args.train_steps, args.batch_size)
             training["flops"] = training_flops(Path(work) / "clip-b16-vision")
+        if args.bundle_requests:
+            print("a whole bundle of the full-size CLIP ViT-B/16 towers: train, export, serve ...", flush=True)
+            bundle = clip_bundle(Path(work), args.bundle_requests)
     cpu = cpu_model()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"cpu": cpu, "threads": torch.get_num_threads(), "repeats": args.repeats,
-                                    "rows": rows, "training": training}, indent=1))
+                                    "rows": rows, "training": training,
+                                    "bundle": bundle}, indent=1))
     print(f"| tower | parameters | cache / image | ONNX fp32 / int8 | torch | ORT fp32 | ORT int8 |  ({cpu}, batch 1)")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, r in rows.items():
@@ -225,6 +328,14 @@ def main(argv: list[str] | None = None) -> None:
             print(f"FLOPs a sample, {name} configuration ({f['trained_parameters_m']} M trained): the tower's forward "
                   f"{f['tower_gflops_per_image']} G, a cached training step {f['cached_step_gflops_per_sample']} G")
 
+    if bundle:
+        print(f"\nthe full-size CLIP bundle: {bundle['total_mb']} MB ({bundle['float32_only_mb']} MB without the int8 "
+              f"files), exported in {bundle['export_minutes']} min, parity passed: {bundle['parity']}")
+        for name, size in bundle["files"].items():
+            print(f"  {name}: {size / 1e6:.1f} MB")
+        for precision, r in bundle["served"].items():
+            print(f"  served {precision}: {r['rss_mib_ready']} MiB resident when ready ({r['rss_mib_after']} after); "
+                  f"/grasp p50 {r['seen']['p50']:.0f} ms a seen prompt, {r['new']['p50']:.0f} ms a new one")
 
 if __name__ == "__main__":
     main()
