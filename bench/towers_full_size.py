@@ -6,7 +6,7 @@ quantization, as the bundle's text graph), and the latency at batch 1 of torch a
 Runtime in float32 and int8 on this CPU (median of ``--repeats``). Random weights cost what
 trained ones cost: the numbers are the sizes', not the values'.
 
-    .venv/bin/python -m bench.towers_full_size                 # ~15 minutes on 2 cores, training and bundle included
+    .venv/bin/python -m bench.towers_full_size                 # ~7 minutes on 2 cores, training and bundle included
     .venv/bin/python -m bench.towers_full_size --repeats 5 --only bert-base --train-steps 0 --bundle-requests 0
 
 Then training: model.train's steps a second with the random-weight CLIP ViT-B/16 vision
@@ -199,9 +199,10 @@ def clip_bundle(work: Path, requests: int) -> dict:
     """The paper's pairing as a whole bundle: the full-size random CLIP ViT-B/16 as both
     towers, trained two cached steps with the default fusion and heads, exported by
     ``python -m export --quantize int8`` (its parity and int8 checks), then served by a
-    real ``python -m service`` in float32 and in int8, with SERVICE_SETTINGS: the bundle's files and their sizes,
-    the export's minutes, the service's resident memory once ready, and /grasp's latency
-    (640x480 JPEG, 3 steps, a seen and a new prompt; bench.http_latency's measure)."""
+    real ``python -m service`` in float32 and in int8, each with SERVICE_SETTINGS: the
+    bundle's files and their sizes, the export's minutes, the service's resident memory once
+    ready, and /grasp's latency (640x480 JPEG, 3 steps, a seen and a new prompt;
+    bench.http_latency's measure)."""
     import subprocess
     import sys
 
@@ -237,7 +238,7 @@ def clip_bundle(work: Path, requests: int) -> dict:
                     row["new" if fresh else "seen"] = {k: got[k] for k in ("p50", "p90", "server_p50")}
                 row["rss_mib_after"] = _rss_mib(server.process.pid)
     return {"files": files, "total_mb": round(sum(files.values()) / 1e6, 1),
-            "float32_only_mb": round(sum(v for k, v in files.items() if k not in int8_only and ".int8." not in k) / 1e6, 1),
+            "float32_only_mb": round(sum(v for k, v in files.items() if k not in int8_only) / 1e6, 1),
             "export_minutes": export_min, "requests": requests, "served": served,
             "parity": json.loads((work / "clip-bundle.report.json").read_text()).get("parity", {}).get("passed")}
 
@@ -311,8 +312,7 @@ def main(argv: list[str] | None = None) -> None:
     cpu = cpu_model()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"cpu": cpu, "threads": torch.get_num_threads(), "repeats": args.repeats,
-                                    "rows": rows, "training": training,
-                                    "bundle": bundle}, indent=1))
+                                    "rows": rows, "training": training, "bundle": bundle}, indent=1))
     print(f"| tower | parameters | cache / image | ONNX fp32 / int8 | torch | ORT fp32 | ORT int8 |  ({cpu}, batch 1)")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, r in rows.items():
