@@ -6,7 +6,7 @@ scissors scenes and on the fixed synthetic test splits.
 
     .venv/bin/python -m bench.finetune_check                 # ~35 min on 2 idle cores
     .venv/bin/python -m bench.finetune_check --steps 100 --refit-steps 100 --train 60 --test 60   # a quick look
-    .venv/bin/python -m bench.finetune_check --set replay=0.7 --runs runs/finetune-replay-0.7        # a variant
+    .venv/bin/python -m bench.finetune_check --set replay=0.5 --runs runs/finetune-replay-0.5        # a variant
 
 Each stage is skipped when its output exists, so an interrupted check goes on where it
 stopped (the fine-tune resumes from its checkpoints). Everything goes under ``--runs``

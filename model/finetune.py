@@ -31,7 +31,9 @@ DEFAULT_START = "models/default/model.pt"
 # The recipe, measured on 300 scenes of a kind the default model never saw
 # (docs/real-data.md, "Fine-tuning"):
 RECIPE = {
-    "replay": 0.5,  # half of each batch replays the synthetic training scenes: without it the old kinds are forgotten
+    # 70 % of each batch replays the synthetic training scenes: without replay the old kinds
+    # are forgotten; 0.5 kept test_unseen within 2.98 points of the start, 0.7 within 1.9
+    "replay": 0.7,
     "lr": 4e-4,  # under half of training from scratch: the start's features are adapted, not replaced
     "warmup_steps": 50,
     "min_lr": 1e-5,

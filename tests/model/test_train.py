@@ -222,7 +222,7 @@ def test_fine_tune_from_weights_switches_refine_on(trained, tmp_path):
 
 def test_fine_tune_on_a_folder_of_a_new_kind_with_replay(trained, tmp_path):
     """"Teach it my objects": a few steps from a trained model.pt on a folder dataset of a
-    kind the start never saw (scissors), half of each batch replayed synthetic scenes."""
+    kind the start never saw (scissors), 70 % of each batch replayed synthetic scenes."""
     photos = tmp_path / "scissors"
     copy_main(["--layout", "folder", "--out", str(photos), "--kinds", "scissors", "--train", "40", "--val", "8",
                "--test", "0", "--workers", "1"])
@@ -232,9 +232,10 @@ def test_fine_tune_on_a_folder_of_a_new_kind_with_replay(trained, tmp_path):
     cfg = finetune_config(start, folder + [f"run_dir={tmp_path / 'run'}", "replay_samples=240", "max_steps=6",
                                            "log_every=1", "tune_steps=1", "warmup_steps=2"])
     assert cfg.model.to_dict() == load_weights(start)[2]["model_config"]  # the start's architecture
-    # validation: the 8 scissors scenes and as many replayed synthetic ones (replay 0.5)
+    # validation: the 8 scissors scenes and replayed synthetic ones in the replay's share
+    # (0.7: 8 x 0.7 / 0.3, 19)
     validation = [s.meta["dataset"] for s in trainset.training_source(cfg)[2]()]
-    assert validation == ["folder"] * 8 + [DATASET_VERSION] * 8
+    assert validation == ["folder"] * 8 + [DATASET_VERSION] * 19
     final = finetune(cfg, refit_steps=5)
     run, stage1 = final.parent, final.parent / "stage1"
     config = json.loads((stage1 / "config.json").read_text())
