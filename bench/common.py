@@ -1,5 +1,5 @@
-"""What the benchmarks share: the machine's description, the test image, percentiles, and
-a real service process on a free loopback port."""
+"""What the benchmarks share: the machine's description, the test image, percentiles, a
+process's memory, and a real service process on a free loopback port."""
 
 from __future__ import annotations
 
@@ -91,6 +91,24 @@ def pct(values, q: float) -> float:
 
 def median(values) -> float:
     return float(np.median(np.asarray(values, dtype=float)))
+
+
+def rss_mib(pid: int) -> float:
+    """A process's VmRSS, MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+def descendants(pid: int) -> list[int]:
+    """A process's children, theirs, and so on (none where it has gone)."""
+    try:
+        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return []
+    out = [int(k) for k in kids]
+    return out + [g for k in out for g in descendants(k)]
 
 
 def free_port() -> int:

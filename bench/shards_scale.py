@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import cpu_flags, cpu_model
+from .common import cpu_flags, cpu_model, descendants
 
 PY = sys.executable
 TRAIN_KEYS = ["max_minutes=100000", "eval_every_minutes=100000", "checkpoint_every_minutes=100000", "log_every=5",
@@ -41,15 +41,6 @@ def _rss_anon_kib(pid: int) -> int | None:
     return None
 
 
-def _children(pid: int) -> list[int]:
-    try:
-        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    except OSError:
-        return []
-    out = [int(k) for k in kids]
-    return out + [g for k in out for g in _children(k)]
-
-
 def measured(args: list[str], log: Path) -> dict:
     """Run ``args``, appending its output to ``log``; (wall seconds, the main process's peak
     RssAnon and the largest peak among its descendants, MiB)."""
@@ -59,7 +50,7 @@ def measured(args: list[str], log: Path) -> dict:
     with open(log, "a") as f:
         proc = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT)
         while proc.poll() is None:
-            for pid in [proc.pid] + _children(proc.pid):
+            for pid in [proc.pid] + descendants(proc.pid):
                 kib = _rss_anon_kib(pid)
                 if kib is not None:
                     peaks[pid] = max(peaks.get(pid, 0), kib)

@@ -29,17 +29,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from .common import machine, pct, save, scene, service, training_jobs
+from .common import machine, pct, rss_mib, save, scene, service, training_jobs
 
 PROMPTS = [f"grasp the {colour} {thing}" for colour in ("red", "blue", "green", "yellow")
            for thing in ("mug", "cup", "bowl", "box", "bottle")]
-
-
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS")
 
 
 async def soak(url: str, pid: int, jpeg: bytes, minutes: float, clients: int, window_s: float,

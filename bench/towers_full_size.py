@@ -176,20 +176,6 @@ def write_full_clip(folder: Path) -> Path:
     return folder
 
 
-def _rss_mib(pid: int) -> float:
-    """VmRSS of a process and its descendants, MiB."""
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            status = Path(f"/proc/{p}/status").read_text()
-            todo += [int(c) for t in Path(f"/proc/{p}/task").iterdir() for c in (t / "children").read_text().split()]
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        total += next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:"))
-    return round(total / 1024, 1)
-
-
 # The service's default shares the cores out among the requests that may compute at once (2
 # at once: 1 ONNX Runtime thread each on 2 cores); a lone client's latency is the other row's.
 SERVICE_SETTINGS = {"default settings": {}, "one request at a time": {"max_concurrency": 1}}
@@ -209,8 +195,11 @@ def clip_bundle(work: Path, requests: int) -> dict:
     from model.config import TrainConfig, apply_overrides
     from model.train import train
 
-    from .common import scene, service
+    from .common import descendants, rss_mib, scene, service
     from .http_latency import measure
+
+    def resident(pid: int) -> float:  # the service's process and any children, MiB
+        return round(sum(rss_mib(p) for p in [pid, *descendants(pid)]), 1)
 
     folder = write_full_clip(work / "clip-b16")
     cfg = apply_overrides(TrainConfig(), [
@@ -232,11 +221,11 @@ def clip_bundle(work: Path, requests: int) -> dict:
     for precision in ("float32", "int8"):
         for label, settings in SERVICE_SETTINGS.items():
             with service(bundle, precision=precision, **settings) as server:
-                row = served[f"{precision}, {label}"] = {"rss_mib_ready": _rss_mib(server.process.pid)}
+                row = served[f"{precision}, {label}"] = {"rss_mib_ready": resident(server.process.pid)}
                 for fresh in (False, True):
                     got = measure(server.url, jpeg, prompt, 3, requests, 3, fresh)
                     row["new" if fresh else "seen"] = {k: got[k] for k in ("p50", "p90", "server_p50")}
-                row["rss_mib_after"] = _rss_mib(server.process.pid)
+                row["rss_mib_after"] = resident(server.process.pid)
     return {"files": files, "total_mb": round(sum(files.values()) / 1e6, 1),
             "float32_only_mb": round(sum(v for k, v in files.items() if k not in int8_only) / 1e6, 1),
             "export_minutes": export_min, "requests": requests, "served": served,

@@ -45,8 +45,8 @@ RECIPE = {
 }
 # Stage 2: the heads learn to send noise to the new kind's grasps from the largest t, as the
 # start's own refit taught them for the old kinds (without it the new kind needs small time
-# points that the old kinds do badly with). Measured: test_unseen 7.5 points under the start
-# after stage 1 alone, 3.0 after 3,000 refit steps (7 min), the new kind 0.70 -> 0.72
+# points that the old kinds do badly with). Measured: test_unseen 6.8 points under the start
+# after stage 1 alone, 1.9 after 3,000 refit steps (7 min), the new kind 0.645 -> 0.687
 # (docs/real-data.md)
 REFIT_STEPS = 3000
 

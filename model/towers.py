@@ -13,7 +13,9 @@ A spec names a tower: ``kind`` or ``kind:<folder>``.
 Nothing is ever downloaded: folders are checked on disk first (a missing file is one line
 of ``TowerError``, before transformers is asked, so there is no hub lookup and no long
 traceback) and then loaded with ``local_files_only=True``. Attention is "eager", so that the
-graphs export to ONNX as plain ops. ``describe()`` gives what a manifest records of a tower.
+graphs export to ONNX as plain ops. A manifest records a tower by its attributes
+(export/bundle.py): ``identity``, ``dim``, ``resolution``, ``patch``, ``mean``/``std``, and a
+text tower's ``max_length`` and ``special_tokens()``.
 """
 
 from __future__ import annotations
@@ -28,8 +30,6 @@ from pathlib import Path
 
 import torch
 from torch import nn
-
-from model.pipeline import PAD_VALUE, RESIZE_MODE
 
 IMAGE_KINDS = ("cnn", "vit", "clip", "hf")
 TEXT_KINDS = ("minilm", "clip", "bert")
@@ -282,23 +282,6 @@ class ImageTower(nn.Module):
             self._identity = folder_identity(f"{self.kind}:{self.folder}")
         return self._identity
 
-    def describe(self) -> dict:
-        return {
-            "kind": self.kind,
-            "name": self.folder.resolve().name,
-            "model_type": self.model_type,
-            "dim": self.dim,
-            "resolution": self.resolution,
-            "patch": self.patch,
-            "grid": self.grid,
-            "tokens": self.grid**2,
-            "mean": list(self.mean),
-            "std": list(self.std),
-            "resize": RESIZE_MODE,
-            "pad_value": PAD_VALUE,
-            "train_layers": self.train_layers,
-        }
-
 
 class TextTower(nn.Module):
     """A frozen text encoder: (input_ids, attention_mask), both (B, L) int64 -> token features
@@ -384,16 +367,6 @@ class TextTower(nn.Module):
             return {"token": added.tokens[i], "id": added.ids[i]} if added.ids else None
 
         return {"pad": {"token": pad["pad_token"], "id": pad["pad_id"]}, "start": token(0), "end": token(-1)}
-
-    def describe(self) -> dict:
-        return {
-            "kind": self.kind,
-            "name": self.name,
-            "model_type": self.model_type,
-            "dim": self.dim,
-            "max_length": self.max_length,
-            "special_tokens": self.special_tokens(),
-        }
 
 
 def _own_positions(self, embeddings: torch.Tensor, height: int, width: int) -> torch.Tensor:

@@ -253,10 +253,11 @@ def load_weights(path: str | Path) -> tuple[LLGD, dict[int, list[float]], dict[s
     # Weights saved before ``film`` was a field were trained without it.
     model_config = ModelConfig(**({"film": False} | record["model_config"]))
     model = LLGD(model_config, NoiseSchedule.from_dict(record["schedule"]), record["objective"])
+    held = towers_of(model)
     for role, identity in record.get("towers", {}).items():
-        if towers_of(model)[role] != identity:
+        if held[role] != identity:
             raise ValueError(f"{path} was trained with the {role} tower {identity}; {model_config.encoder} holds "
-                             f"{towers_of(model)[role]}: other weights under that folder")
+                             f"{held[role]}: other weights under that folder")
     model.load_state_dict(record["state_dict"])
     return model.eval(), {int(k): v for k, v in record["time_points"].items()}, record
 

@@ -147,15 +147,14 @@ def test_image_tower_is_frozen_but_its_last_layers(folders, name, kind, last, no
         ImageTower(spec, train_layers=3)
 
 
-def test_image_describe_is_json_for_the_manifest(folders):
+def test_image_tower_facts_for_the_manifest(folders):
+    """What export/bundle.py's ``image_encoder`` records of a tower."""
     tower = ImageTower(f"hf:{folders['dinov2_reg']}")
-    desc = json.loads(json.dumps(tower.describe()))
-    assert desc == {
-        "kind": "hf", "name": "dinov2_reg", "model_type": "dinov2_with_registers", "dim": 32, "resolution": 32,
-        "patch": 8, "grid": 4, "tokens": 16, "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD),
-        "resize": "letterbox", "pad_value": 128, "train_layers": 0,
-    }
-    assert str(folders["dinov2_reg"].parent) not in json.dumps(desc)  # the folder's name, not its path
+    assert (tower.kind, tower.model_type, tower.dim, tower.resolution, tower.patch, tower.grid, tower.train_layers) == (
+        "hf", "dinov2_with_registers", 32, 32, 8, 4, 0)
+    assert (list(tower.mean), list(tower.std)) == (list(IMAGENET_MEAN), list(IMAGENET_STD))
+    assert tower.identity.startswith("hf:dinov2_reg@")  # the folder's name, not its path
+    assert str(folders["dinov2_reg"].parent) not in tower.identity
 
 
 def test_a_tower_reads_the_pipeline_letterbox_in_its_own_normalisation(folders):
@@ -220,14 +219,15 @@ def test_text_tower_tokens_and_features_match_transformers(folders, name, kind, 
     assert not any(p.requires_grad for p in tower.parameters()) and not tower.train().training
 
 
-def test_text_describe_names_the_special_tokens(folders):
-    clip = json.loads(json.dumps(TextTower(f"clip:{folders['clip']}").describe()))
+def test_text_tower_facts_name_the_special_tokens(folders):
+    """What export/bundle.py's manifest records of a text tower."""
+    clip = TextTower(f"clip:{folders['clip']}")
     eos = {"token": "<|endoftext|>", "id": 1}
-    assert clip == {"kind": "clip", "name": "clip", "model_type": "clip_text_model", "dim": 32, "max_length": 77,
-                    "special_tokens": {"pad": eos, "start": {"token": "<|startoftext|>", "id": 0}, "end": eos}}
-    bert = TextTower(f"bert:{folders['bert']}").describe()
-    assert bert["special_tokens"] == {"pad": {"token": "[PAD]", "id": 0}, "start": {"token": "[CLS]", "id": 2},
-                                      "end": {"token": "[SEP]", "id": 3}}
+    assert (clip.kind, clip.name, clip.model_type, clip.dim, clip.max_length) == ("clip", "clip", "clip_text_model", 32, 77)
+    assert json.loads(json.dumps(clip.special_tokens())) == {
+        "pad": eos, "start": {"token": "<|startoftext|>", "id": 0}, "end": eos}
+    assert TextTower(f"bert:{folders['bert']}").special_tokens() == {
+        "pad": {"token": "[PAD]", "id": 0}, "start": {"token": "[CLS]", "id": 2}, "end": {"token": "[SEP]", "id": 3}}
 
 
 def test_old_clip_folder_gets_a_tokenizer_json_built(folders, tmp_path, monkeypatch):
@@ -250,9 +250,8 @@ def test_minilm_is_model_text_encoder():
     assert torch.equal(ids, tokenize(tower.tokenizer, [PROMPTS[0], LONG])[0])
     with torch.no_grad():
         assert torch.equal(tower(ids, mask), TextEncoder()(ids, mask))
-    desc = json.loads(json.dumps(tower.describe()))
-    assert desc["name"] == "sentence-transformers/all-MiniLM-L6-v2"
-    assert desc["special_tokens"]["start"] == {"token": "[CLS]", "id": 101}
+    assert tower.name == tower.identity == "sentence-transformers/all-MiniLM-L6-v2"
+    assert tower.special_tokens()["start"] == {"token": "[CLS]", "id": 101}
     assert not any(p.requires_grad for p in tower.parameters())
 
 
