@@ -41,7 +41,7 @@ from .config import RefitConfig, TrainConfig, apply_overrides
 from .losses import head_losses, mean_is_grasp
 from .networks import LLGD
 from .predict import Predictor
-from .stream import batch_of, pad_grasps, to_batch
+from .stream import WeightedDraws, batch_of, pad_grasps, to_batch
 from .text import TextFeatures
 from .train import CHECKPOINT, WEIGHTS, ema_update, head_options, load_weights, lr_at, save_weights, tune_time_points, validate
 
@@ -121,7 +121,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     shares = [1.0 - cfg.replay, cfg.replay] if cfg.replay else [1.0]
     y_all = torch.from_numpy(np.concatenate([y for y, _, _, _ in sets]))
     uniform_all = torch.from_numpy(np.concatenate([u for _, u, _, _ in sets]))
-    draw_p = np.concatenate([share * p / p.sum() for share, (_, _, p, _) in zip(shares, sets)])
+    draw = WeightedDraws(np.concatenate([share * p / p.sum() for share, (_, _, p, _) in zip(shares, sets)]))
     grasps_all = [g for _, _, _, grasps in sets for g in grasps]  # every grasp of each row, padded a batch at a time
     log(f"refit: {len(y_all)} frozen conditions of {rcfg.checkpoint} ({record.get('steps', '?')} steps), "
         f"objective {model.objective}, grasp_draw {rcfg.grasp_draw}; the mean is a grasp for {uniform_all.float().mean():.1%}")
@@ -162,7 +162,7 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
     while step < rcfg.max_steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(rcfg, step, step / rcfg.max_steps)
-        idx = rng.choice(len(y_all), rcfg.batch_size, p=draw_p)
+        idx = draw(rng, rcfg.batch_size)
         grasps, masks = map(torch.from_numpy, pad_grasps([grasps_all[i] for i in idx]))
         idx = torch.from_numpy(idx)
         losses = head_losses(model, target, y_all[idx], grasps, masks, boundaries,

@@ -105,17 +105,32 @@ class ShardStream(IterableDataset):
             yield batch_of(samples) | {"index": torch.from_numpy(drawn)}
 
 
+class WeightedDraws:
+    """Draws with replacement of indices 0..N-1 with probabilities ``p`` (summing to 1), at
+    O(n log N) a draw of n: the cumulative distribution is made once. ``rng.choice(N, n,
+    p=p)`` rebuilds and checks it over all N every call (bench/draws_scale.py measures both
+    at 1M); this is numpy's own computation done once, so it draws exactly the indices that
+    ``rng.choice`` draws from the same generator state (tests/model/test_shards.py)."""
+
+    def __init__(self, p: np.ndarray) -> None:
+        self.cdf = np.cumsum(p, dtype=np.float64)
+        self.cdf /= self.cdf[-1]
+
+    def __call__(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        return self.cdf.searchsorted(rng.random(n), side="right")
+
+
 class _Draws:
     """Weighted draws with replacement from one reader's part of one pack."""
 
     def __init__(self, pack: Shards, part: int, parts: int, balance: float) -> None:
         self.pack = pack
         self.idx = part_indices(len(pack), part, parts)
-        self.p = pack.draw_weights(self.idx, balance)
-        self.p /= self.p.sum()
+        weights = pack.draw_weights(self.idx, balance)
+        self.positions = WeightedDraws(weights / weights.sum())
 
     def draw(self, rng: np.random.Generator, n: int) -> tuple[Samples, np.ndarray]:
-        drawn = self.idx[rng.choice(len(self.idx), n, p=self.p)]
+        drawn = self.idx[self.positions(rng, n)]
         return self.pack.read(drawn), drawn
 
 

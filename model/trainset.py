@@ -113,6 +113,16 @@ def _shard_name(k: int) -> str:
     return f"shard-{k:05d}"
 
 
+def part_of(sample, synthetic: bool) -> str:
+    """The part a sample's prompt names, for part balancing ("" = the whole object): the
+    synthetic grammar's reading of a synthetic prompt (``named_part``), else the reader's
+    own ``meta["part"]`` (Grasp-Anything++'s label stems, a folder's ``part`` field), never
+    the grammar: real prompts that happen to match its phrases are not parts."""
+    if synthetic:
+        return named_part(sample.prompt) or ""
+    return str(sample.meta.get("part") or "")
+
+
 def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], dict[str, int], int]:
     """Render samples [start, stop) of the source into ``tmp``: everything but the text
     features, which the parent computes. Returns (k, the shard's distinct prompts, its
@@ -120,9 +130,11 @@ def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], di
     k, start, stop, input_size, tmp = job
     out = Path(tmp)
     images = np.lib.format.open_memmap(out / "images.npy", "w+", np.uint8, (stop - start, input_size, input_size, 3))
-    vectors, prompts, present, anchors = [], [], [], []
+    vectors, prompts, present, anchors, part_of_sample = [], [], [], [], []
+    synthetic = isinstance(_SOURCE, SyntheticDataset)
     for j, i in enumerate(range(start, stop)):
         s = _SOURCE[i]
+        part_of_sample.append(part_of(s, synthetic))
         images[j] = model_image(s.image, input_size)
         v = grasps_to_model(s.grasps, transform_for(s.image, input_size)).astype(np.float32).reshape(-1, 6)
         vectors.append(v)
@@ -133,7 +145,6 @@ def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], di
     del images
     distinct = sorted(set(prompts))
     prompt_index = {p: i for i, p in enumerate(distinct)}
-    part_of_sample = [named_part(p) or "" for p in prompts]
     parts = sorted(set(part_of_sample))
     np.save(out / "grasps.npy", np.concatenate(vectors) if vectors else np.zeros((0, 6), np.float32))
     np.save(out / "offsets.npy", np.concatenate([[0], np.cumsum([len(v) for v in vectors])]).astype(np.int64))

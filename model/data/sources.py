@@ -10,7 +10,7 @@ source is one new module and one line in ``SOURCES``.
     data.annotations_root annotations kept apart from the images (Grasp-Anything++ as released)
     data.splits_dir       split lists of one's own (<split>.txt, one key a line) instead of the shipped ones
     data.train            official (the source's train split) or all (every key in no test list)
-    data.val_split        "" (min(VAL_MAX, VAL_FRACTION) of the training keys by key hash,
+    data.val_split        "" (validation_count of the training keys by key hash,
                           taken out of training) or the name of a split list in data.splits_dir
     data.prompt           the prompt of every sample of a source without language (cornell, jacquard)
 
@@ -32,7 +32,11 @@ from .sample import Sample
 
 SYNTHETIC = "synthetic"
 VAL_MAX = 1000  # validation keys at most ...
-VAL_FRACTION = 0.05  # ... and at most this share of the training keys
+VAL_FRACTION = 0.05  # ... and this share of the training keys, ...
+# ... but a small set keeps min(VAL_FLOOR, a VAL_FLOOR_SHARE of them): 5 % of 300 photos is 15
+# scenes, too few to choose time points on (one scene is 6.7 points); 50 of them is 2 points
+VAL_FLOOR = 50
+VAL_FLOOR_SHARE = 0.2
 
 
 @dataclass
@@ -156,13 +160,19 @@ class Subset:
         return self.reader[int(self.indices[i])]
 
 
+def validation_count(n: int) -> int:
+    """How many of ``n`` distinct training keys validate: VAL_FRACTION of them, at least
+    min(VAL_FLOOR, VAL_FLOOR_SHARE of them) and at most VAL_MAX, and at least 1."""
+    return max(1, min(VAL_MAX, max(int(VAL_FRACTION * n), min(VAL_FLOOR, int(VAL_FLOOR_SHARE * n)))))
+
+
 def validation_keys(keys: Sequence[str]) -> set[str]:
-    """min(VAL_MAX, VAL_FRACTION of them, at least 1) of the distinct ``keys``, those whose
-    sha256 sorts first: fixed by the keys alone, not by their order or Python's hash seed."""
+    """``validation_count`` of the distinct ``keys``, those whose sha256 sorts first: fixed
+    by the keys alone, not by their order or Python's hash seed."""
     distinct = sorted(set(keys), key=lambda k: hashlib.sha256(k.encode()).hexdigest())
     if len(distinct) < 2:
         raise ValueError(f"the training split has {len(distinct)} key(s): at least 2 are needed, one to validate on")
-    return set(distinct[: max(1, min(VAL_MAX, int(VAL_FRACTION * len(distinct))))])
+    return set(distinct[: validation_count(len(distinct))])
 
 
 def train_and_validation(data: DataConfig) -> tuple[Subset, Subset]:

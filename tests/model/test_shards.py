@@ -22,7 +22,7 @@ from model.config import TrainConfig, apply_overrides
 from model.data.folder import FolderDataset, write_folder
 from model.data.sample import Sample
 from model.data.synthetic import SyntheticDataset
-from model.stream import ShardStream, batch_of, loader, part_indices
+from model.stream import ShardStream, WeightedDraws, batch_of, loader, part_indices
 from model.text import TextFeatures
 from model.trainset import ShardError, Shards
 
@@ -137,6 +137,26 @@ def test_a_sample_keeps_all_its_30_grasps(tmp_path, text):
     assert batch["grasps"].shape[1] == 30 and sorted(batch["grasp_mask"].sum(1).tolist()) == [2, 30]
 
 
+def test_a_real_source_is_balanced_by_its_readers_parts_not_by_the_synthetic_grammar(tmp_path, text):
+    """A folder's ``part`` field decides a sample's part: a prompt that only happens to read
+    like the synthetic grammar's ("by its handle") with no part field is the whole object,
+    and a part the grammar does not know ("spout") is counted as given."""
+    image = np.full((60, 80, 3), 90, np.uint8)
+    grasp = [Grasp(30, 30, 12, 4, 0.0)]
+    samples = [Sample(image, "grasp the mug by its handle", grasp),  # no part field: whole
+               Sample(image, "hold the kettle at the spout", grasp, meta={"part": "spout"}),
+               Sample(image, "grasp the pan by its handle", grasp, meta={"part": "handle"})]
+    root = write_folder(tmp_path / "photos", samples, image_format="png", split_of=lambda s: "train")
+    pack = Shards(_pack(tmp_path, FolderDataset(root, "train"), text))
+    assert pack.part_frequencies() == {"": 1 / 3, "spout": 1 / 3, "handle": 1 / 3}
+    synthetic = Shards(_pack(tmp_path, SyntheticDataset("train", 20, seed=0), text, name="synthetic"))
+    scenes = SyntheticDataset("train", 20, seed=0)
+    assert sum(synthetic.part_frequencies().values()) == pytest.approx(1.0)
+    assert synthetic.column("part_ids").shape == (20,)
+    named = {p: sum((scenes[i].meta["part"] or "") == p for i in range(20)) / 20 for p in synthetic.part_frequencies()}
+    assert named == synthetic.part_frequencies()
+
+
 def test_the_pack_command_packs_a_training_configuration_ahead_of_training(tmp_path):
     """``python -m model.trainset`` with model.train's keys: the folder it prints is the
     complete pack of the source's training split, where model.train looks for it."""
@@ -163,6 +183,17 @@ def test_the_parts_interleave_and_cover_the_pack():
     assert parts[1].tolist() == [1, 5, 9]
     with pytest.raises(ValueError, match="fewer than its 12 readers"):
         part_indices(10, 0, 12)
+
+
+def test_weighted_draws_are_numpys_choice_made_once():
+    """The stream's sampler draws exactly what ``rng.choice(N, n, p=)`` draws from the same
+    generator state (the batches of every recipe stay what they were), without rebuilding
+    the distribution each call."""
+    weights = np.random.default_rng(3).random(10_000) ** 4 + 1e-3
+    p = weights / weights.sum()
+    draws, old, new = WeightedDraws(p), np.random.default_rng([0, 7]), np.random.default_rng([0, 7])
+    for n in (64, 1, 300):
+        assert np.array_equal(draws(new, n), old.choice(len(p), n, p=p))
 
 
 def test_draws_follow_the_part_balance(whole):

@@ -72,7 +72,9 @@ def test_a_folder_that_is_not_there_is_named_when_the_data_is_read():
 def test_validation_keys_are_fixed_by_the_keys_alone():
     keys = [f"scene{i}" for i in range(400)]
     chosen = validation_keys(keys)
-    assert len(chosen) == 20  # 5 %
+    assert len(chosen) == 50  # 5 % is 20: a small set keeps min(50, a fifth)
+    # 5 % of 2,000; a fifth of 100 and of 10; 50 of 300 photos (model.finetune's documented set), not 15
+    assert [len(validation_keys([f"k{i}" for i in range(n)])) for n in (2000, 100, 10, 300)] == [100, 20, 2, 50]
     assert validation_keys(list(reversed(keys)) + keys[:50]) == chosen  # order and repeats do not matter
     assert len(validation_keys([f"k{i}" for i in range(100_000)])) == VAL_MAX
     assert len(validation_keys(["a", "b"])) == 1
