@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> None:
             keys = (data + [f"run_dir={run}", f"threads={args.threads}", f"replay={share:g}"]
                     + ([f"max_steps={args.steps}"] if args.steps else []) + args.set)
             refit = ["--refit-steps", str(args.refit_steps)] if args.refit_steps is not None else []
-            _run([PY, "-m", "model.finetune", "--start", str(args.start), *_sets(keys), *refit, "--resume"], run.with_suffix(".log"))
+            _run([PY, "-m", "model.finetune", "--start", str(args.start), *_sets(keys), *refit, "--resume"],
+                 runs / f"replay-{share:g}.log")
         validation[share] = validation_scores(run / "model.pt", photos, run / "scores")
     chosen = choose({s: validation[s] for s in shares})
     print(f"chosen on validation: replay {chosen:g}", flush=True)

@@ -2,6 +2,18 @@
 once through the synthetic source and once through a copy in a real layout, at one budget
 and seed, then scored on the synthetic test splits over 4 noise seeds (``model.compare``).
 
+What it cannot show:
+
+- an angle-convention error: the copy (``model.data.synthetic.copy``) writes each grasp's
+  angle negated, as θ clockwise, and the reader negates it back, so a wrong sign in that
+  convention is undone by its own inverse here (tests/model/test_grasp_anything.py checks
+  the convention against the reference loader's corners);
+- a difference beyond training noise: the 95 % interval is a bootstrap over the test scenes
+  of one training run per arm (one seed each), not over training runs;
+- agreement in quality at a small budget: a run far from trained (H ≈ 0.06 at 150 steps)
+  shows the path runs end to end, not that the two learn alike; the check is meant to be
+  made where the synthetic run is past H 0.50 (the default budget).
+
     .venv/bin/python -m bench.learning_check                                # Grasp-Anything++, 40,000 scenes, 2,400 steps
     .venv/bin/python -m bench.learning_check --layout folder --scenes 10000 --steps 400   # the shorter folder check
 
@@ -9,8 +21,8 @@ Each stage is skipped when its output exists, so an interrupted check goes on wh
 stopped (training resumes from its checkpoint). Everything goes under ``--runs``
 (``runs/learning-check``): the copy, both runs, their logs and ``compare-*.txt``. A training
 run of 2,400 steps took 46 and 49 minutes on 2 AVX2 cores (1.1–1.2 s a step alone); the
-whole check, from nothing, about 2 hours (docs/real-data.md, "Proof that the real
-path learns"). Run it on an otherwise idle machine.
+whole check, from nothing, about 2 hours (docs/real-data.md, "The learning check").
+Run it on an otherwise idle machine.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """Checkpoint -> model bundle: the ONNX graphs, the tokenizer and the manifest.
 
 - ``text.onnx``: ``input_ids`` and ``attention_mask`` (B,L) int64 -> ``text_features``
-  (B,L,384) float32: the frozen MiniLM text encoder alone, so the service can cache its
-  output per prompt (it never changes for a prompt).
-- ``encoder.onnx``: ``image`` (B,3,S,S) float32 normalised, ``text_features`` (B,L,384)
+  (B,L,T) float32: the frozen text encoder alone (MiniLM or the model's text tower), so the
+  service can cache its output per prompt (it never changes for a prompt). T is that
+  encoder's token width, recorded in the manifest's ``text.dim``.
+- ``encoder.onnx``: ``image`` (B,3,S,S) float32 normalised, ``text_features`` (B,L,T)
   and ``attention_mask`` (B,L) int64 -> ``condition`` y (B,D), ``presence`` (B,)
   probability, and what each sampler's network reads of y, computed once per condition:
   ``consistency_condition`` (B,Hc) and ``score_condition`` (B,Hs) (the networks'
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
 import warnings
 import zipfile
@@ -36,8 +38,10 @@ from torch import nn
 
 import numpy as np
 
-from core.manifest import FORMAT_VERSION, Encoding, Graph, ImageEncoder, Int8, Manifest, Preprocess, Schedule, Text, sha256_of
+from core.manifest import (FORMAT_VERSION, MANIFEST, OLDEST_FORMAT_VERSION, BundleError, Encoding, Graph, ImageEncoder, Int8, Manifest,
+                           Preprocess, Schedule, Text, load_manifest, sha256_of)
 from model import pipeline
+from model.cli import UserError
 from model.networks import LLGD, with_frozen_weights
 from model.towers import TextTower
 
@@ -45,7 +49,7 @@ OPSET = 17
 
 
 class EncoderGraph(nn.Module):
-    """(image, MiniLM token features, mask) -> (condition, presence probability, the
+    """(image, the text encoder's token features, mask) -> (condition, presence probability, the
     consistency and score networks' condition features)."""
 
     def __init__(self, model: LLGD) -> None:
@@ -170,12 +174,100 @@ def build_manifest(model: LLGD, text: TextTower, time_points: dict[int, list[flo
     )
 
 
-def fresh_folder(out: Path) -> Path:
-    out = Path(out)
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
-    return out
+# Where an export writes, beside ``--out`` (the same parent, so on the same filesystem and
+# each rename atomic): ``<out>.export-tmp-<pid>`` holds the bundle being written, and
+# ``<out>.export-old-<pid>`` the bundle it replaces, for the moment between the two renames.
+# Named after ``--out`` so that a later export recognises (and cleans) what an interrupted
+# one left, and only that.
+STAGING, ASIDE = ".export-tmp-", ".export-old-"
+
+
+class OutError(UserError):
+    """``--out`` names a folder the export will not replace; the message is one line (a
+    user's mistake: model.cli prints it and exits 2)."""
+
+
+def bundle_problem(folder: Path) -> str | None:
+    """Why ``folder`` (an existing folder) is not one the export may replace, or None: an
+    empty folder, or a bundle (a ``manifest.json`` as core.manifest reads it, of any format
+    version, with nothing beside it that the manifest does not list) may be; anything else is
+    a user's, never deleted."""
+    entries = sorted(p.name for p in folder.iterdir())
+    if not entries:
+        return None
+    if MANIFEST not in entries:
+        return f"it is not empty ({', '.join(entries[:3])}{', ...' if len(entries) > 3 else ''}) and has no {MANIFEST}: not a model bundle"
+    try:
+        raw = json.loads((folder / MANIFEST).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return f"its {MANIFEST} is not valid JSON ({exc}): not a model bundle"
+    if not isinstance(raw, dict) or not isinstance(raw.get("format_version"), int):
+        return f"its {MANIFEST} has no integer format_version: not a model bundle"
+    if OLDEST_FORMAT_VERSION <= raw["format_version"] <= FORMAT_VERSION:  # a format this code reads: the schema too
+        try:
+            load_manifest(folder, verify=False)
+        except BundleError as exc:
+            return f"{exc}: not a model bundle"
+    listed = raw.get("files") if isinstance(raw.get("files"), dict) else {}
+    strays = [name for name in entries if name != MANIFEST and name not in listed]
+    if strays:
+        return (f"it holds {', '.join(strays[:3])}{', ...' if len(strays) > 3 else ''}, which its {MANIFEST} does not list "
+                "(a bundle's folder holds its own files only): move them out first")
+    return None
+
+
+def check_out(out: Path) -> Path:
+    """The folder ``--out`` names, made absolute (a bundle is written beside it), or an
+    OutError where it is not one the export may replace (``bundle_problem``)."""
+    target = Path(out).resolve()
+    if not target.name:
+        raise OutError(f"--out {out}: the filesystem's root cannot hold a bundle; name a new folder")
+    if target.exists() and not target.is_dir():
+        raise OutError(f"--out {out}: is a file, not a folder; name a new folder, an empty one or a bundle to replace")
+    if target.is_dir() and os.path.ismount(target):  # it cannot be renamed, and what is beside it is another filesystem
+        raise OutError(f"--out {out}: is a mount point; name a folder inside it")
+    if target.is_dir() and (problem := bundle_problem(target)):
+        raise OutError(f"--out {out}: refusing to replace this folder: {problem}; name a new folder, an empty one or a bundle to replace")
+    return target
+
+
+def staging_folder(target: Path, log=lambda msg: None) -> Path:
+    """A new, empty folder beside ``target`` to write its bundle into. What an earlier export
+    to ``target`` left is dealt with first: a staging folder is removed; a bundle set aside is
+    put back where ``target`` is missing (that export died between its two renames,
+    ``install``), else removed (it died after them)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    for left in sorted(target.parent.glob(f"{target.name}{STAGING}*")):
+        log(f"removing {left}, left by an interrupted export")
+        shutil.rmtree(left)
+    for left in sorted(target.parent.glob(f"{target.name}{ASIDE}*")):
+        if not target.exists():
+            log(f"putting back {left} as {target}: an export stopped while replacing it")
+            os.rename(left, target)
+        else:
+            log(f"removing {left}, the bundle an earlier export replaced")
+            shutil.rmtree(left)
+    staged = target.with_name(f"{target.name}{STAGING}{os.getpid()}")
+    staged.mkdir()  # the usual mode (umask), as the folder it becomes had before
+    return staged
+
+
+def install(staged: Path, target: Path) -> None:
+    """Put the checked bundle in ``staged`` at ``target``: the old bundle, if any, moved
+    aside, the new one renamed in, the old one removed. A process killed between the two
+    renames leaves no folder at ``target``, the old bundle in ``<target>.export-old-<pid>``
+    and the new, checked one in ``<target>.export-tmp-<pid>``; the next export to
+    ``target`` puts the old one back first (``staging_folder``). Never is a bundle at
+    ``target`` half written. Raises OutError if ``target`` changed into a folder the export
+    may not replace while it ran."""
+    check_out(target)
+    if not target.exists():
+        os.rename(staged, target)
+        return
+    aside = target.with_name(f"{target.name}{ASIDE}{os.getpid()}")
+    os.rename(target, aside)
+    os.rename(staged, target)
+    shutil.rmtree(aside)
 
 
 def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:

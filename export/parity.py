@@ -48,12 +48,14 @@ def random_tokens(bundle: Bundle, rng: np.random.Generator, rows: int, length: i
     return np.concatenate([np.tile(np.array(start, np.int64), (rows, 1)), body, np.tile(np.array(end, np.int64), (rows, 1))], 1)
 
 
-def check_parity(model: LLGD, text: TextTower, folder: Path, samples: list, log: Callable[[str], None]) -> dict:
-    """ONNX Runtime vs torch: random inputs, the run's own ``samples``, success decisions."""
+def check_parity(model: LLGD, text: TextTower, folder: Path, samples: list, log: Callable[[str], None],
+                 tolerance: float = TOLERANCE) -> dict:
+    """ONNX Runtime vs torch: random inputs, the run's own ``samples``, success decisions;
+    every difference within ``tolerance`` (``--parity-tolerance`` may only tighten it)."""
     bundle = Bundle(folder)
     rng = np.random.default_rng(0)
     size, d = model.cfg.input_size, model.encoder.condition_size
-    report: dict = {"tolerance": TOLERANCE}
+    report: dict = {"tolerance": tolerance}
 
     # Random inputs, at batch sizes 1, 3 and 64.
     diffs = dict.fromkeys(("text_features", "condition", "presence", "x0", "x0_shared"), 0.0)
@@ -116,7 +118,7 @@ def check_parity(model: LLGD, text: TextTower, folder: Path, samples: list, log:
               + [real["condition"], real["presence"]]
               + [real[f"x0_{s}_steps"] for s in PARITY_STEPS])
     relative = max(diffs[k] for k in ("condition_features_relative", "score_relative", "score_shared_relative"))
-    report["passed"] = bool(max(checks) <= TOLERANCE and relative <= TOLERANCE
+    report["passed"] = bool(max(checks) <= tolerance and relative <= tolerance
                             and all(a["same"] == a["n"] for a in agree.values()))
     log(f"parity: random {diffs}; real {real}; decisions {agree}; passed {report['passed']}")
     return report

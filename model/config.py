@@ -8,6 +8,8 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from .cli import ConfigError
+from .data import sources
 from .data.sources import SYNTHETIC, DataConfig
 from .networks import ModelConfig
 
@@ -37,6 +39,9 @@ class TrainConfig:
     cache_dir: str = "cache"  # packs (model/trainset.py) go here
     data_workers: int = 2  # processes that pack
     shard_samples: int = 1000  # samples a shard of the pack
+    # the share of the samples a pack may skip for a corrupt file (a truncated image, .pt or
+    # pickle: named in the log and the pack's index.json); beyond it the pack stops and lists them
+    max_corrupt: float = 0.001
     loader_workers: int = 1  # DataLoader processes a training process reads its batches with (0: itself)
     # a frozen pretrained image tower (model.encoder clip:/hf:, encoder_train_layers 0): its
     # patch tokens are packed once (image_tokens.npy) and training runs the fusion and heads
@@ -104,26 +109,27 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         d = dict(d)
-        model = ModelConfig(**d.pop("model", {}))
-        data = DataConfig(**d.pop("data", {}))  # weights from before data sources: synthetic
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        model, data = d.pop("model", {}), d.pop("data", {})  # weights from before data sources: synthetic
+        for section, values, prefix in ((ModelConfig, model, "model."), (DataConfig, data, "data."), (cls, d, "")):
+            _refuse_unknown(section, values, prefix)
+        model, data = ModelConfig(**model), DataConfig.from_dict(data)
         if "tune_steps" in d:
             d["tune_steps"] = tuple(d["tune_steps"])
         return cls(model=model, data=data, **d).checked()
 
     def checked(self) -> "TrainConfig":
-        self.data.checked()
+        self.data.checked()  # its refusals are ConfigErrors too
         if self.gpu_precision not in GPU_PRECISIONS:
-            raise ValueError(f"gpu_precision must be one of {', '.join(GPU_PRECISIONS)}, got {self.gpu_precision!r}")
+            raise ConfigError(f"gpu_precision must be one of {', '.join(GPU_PRECISIONS)}, got {self.gpu_precision!r}")
         if not 0.0 <= self.replay < 1.0:
-            raise ValueError(f"replay is the share of a batch drawn from the synthetic scenes: in [0, 1), got {self.replay}")
+            raise ConfigError(f"replay is the share of a batch drawn from the synthetic scenes: in [0, 1), got {self.replay}")
         if self.replay and self.data.source == SYNTHETIC:
-            raise ValueError("replay draws synthetic scenes beside another data.source; the synthetic source needs none")
+            raise ConfigError("replay draws synthetic scenes beside another data.source; the synthetic source needs none")
         if self.grasp_draw not in GRASP_DRAWS:
-            raise ValueError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
+            raise ConfigError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
+        if not 0.0 <= self.max_corrupt <= 1.0:
+            raise ConfigError(f"max_corrupt is the share of samples a pack may skip for a corrupt file: in [0, 1], "
+                              f"got {self.max_corrupt}")
         return self
 
 
@@ -157,7 +163,7 @@ class RefitConfig:
 
     def checked(self) -> "RefitConfig":
         if self.grasp_draw not in GRASP_DRAWS:
-            raise ValueError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
+            raise ConfigError(f"grasp_draw must be one of {', '.join(GRASP_DRAWS)}, got {self.grasp_draw!r}")
         return self
 
 
@@ -173,11 +179,28 @@ def _coerce(value: str, current: Any) -> Any:
     return type(current)(value) if current is not None else value
 
 
+def _kind(current: Any) -> str:
+    """What a key takes, for the message that refuses a value."""
+    if isinstance(current, bool):
+        return "true or false"
+    if isinstance(current, tuple):
+        return "integers separated by commas"
+    return {int: "an integer", float: "a number"}.get(type(current), type(current).__name__)
+
+
+def _refuse_unknown(cls, values: dict[str, Any], prefix: str) -> None:
+    """A config file's (or a record's) keys that ``cls`` lacks, refused by name."""
+    unknown = set(values) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ConfigError(f"unknown config keys: {', '.join(prefix + k for k in sorted(unknown))} "
+                          f"(the keys of {cls.__name__} are: {', '.join(prefix + f.name for f in fields(cls))})")
+
+
 def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
     """``key=value`` pairs; ``model.key=value`` reaches the network's config."""
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"--set needs key=value, got {item!r}")
+            raise ConfigError(f"--set needs key=value, got {item!r}")
         key, value = item.split("=", 1)
         target: Any = cfg
         *path, name = key.strip().split(".")
@@ -185,7 +208,7 @@ def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
             parent, target = target, getattr(target, p, None)
             if not is_dataclass(target):
                 nested = [f.name for f in fields(parent) if is_dataclass(getattr(parent, f.name))]
-                raise ValueError(f"unknown config key {key!r}: {p!r} is no section of {type(parent).__name__}"
+                raise ConfigError(f"unknown config key {key!r}: {p!r} is no section of {type(parent).__name__}"
                                  f" (its sections: {', '.join(nested) or 'none'})")
         name = getattr(target, "ALIASES", {}).get(name, name)
         valid = [f.name for f in fields(target)]
@@ -193,12 +216,29 @@ def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
             prefix = ".".join(path) + "." if path else ""
             nested = [f"{prefix}{f.name}.*" for f in fields(target) if is_dataclass(getattr(target, f.name))]
             plain = [prefix + f.name for f in fields(target) if not is_dataclass(getattr(target, f.name))]
-            raise ValueError(f"unknown config key {key!r} of {type(target).__name__}; the keys are: "
+            raise ConfigError(f"unknown config key {key!r} of {type(target).__name__}; the keys are: "
                              + ", ".join(plain + nested))
-        setattr(target, name, _coerce(value, getattr(target, name)))
+        current = getattr(target, name)
+        try:
+            setattr(target, name, _coerce(value, current))
+        except ValueError:  # int("abc"), float("fast"): the value given, not a bug
+            raise ConfigError(f"--set {item}: {key} takes {_kind(current)}, got {value!r}") from None
     return cfg
 
 
 def load_config(path: str | None, overrides: list[str]) -> TrainConfig:
-    cfg = TrainConfig.from_dict(json.loads(Path(path).read_text())) if path else TrainConfig()
+    cfg = TrainConfig.from_dict(_read_config_file(path)) if path else TrainConfig()
     return apply_overrides(cfg, overrides).checked()
+
+
+def _read_config_file(path: str) -> dict[str, Any]:
+    """A ``--config`` file's fields (a missing file is a FileNotFoundError, which names it)."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--config {path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"--config {path}: expected a JSON object of TrainConfig fields, got {type(d).__name__}")
+    return d
+
+

@@ -36,7 +36,6 @@ at batch 1 in torch (text encoder, condition, sampler), the median over 20 sampl
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -49,12 +48,13 @@ from core.grasp import is_success
 from core.merge import DEFAULT_HYPOTHESES
 from core.metrics import auroc, harmonic_mean, success_rate
 
+from . import cli
 from .config import TrainConfig, apply_overrides
 from .data import sources
 from .data.synthetic import SyntheticDataset
 from .pipeline import at_input_size
 from .predict import Predictor
-from .train import load_weights
+from .train import load_weights, read_record
 
 SPLITS = ("test_seen", "test_unseen")
 SYNTHETIC_SAMPLES = 1000
@@ -224,7 +224,7 @@ def data_config(overrides: list[str]) -> sources.DataConfig | None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = cli.Parser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", required=True, help="a model.pt written by model.train")
     parser.add_argument("--regression", help="the regression baseline's model.pt")
     parser.add_argument("--json", required=True, type=Path, help="where to write the results")
@@ -234,12 +234,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="data.KEY=VALUE",
                         help="the data to evaluate on (default: the checkpoint's own source)")
     args = parser.parse_args(argv)
-    if not Path(args.checkpoint).exists():
-        parser.error(f"no checkpoint at {args.checkpoint}")
+    for flag, path in (("--checkpoint", args.checkpoint), ("--regression", args.regression)):
+        if path is not None and not Path(path).is_file():
+            raise cli.UserError(f"{flag} {path}: no such file; give a model.pt written by model.train")
     try:
         data = data_config(args.set)
-    except ValueError as exc:
-        parser.error(str(exc))
+    except ValueError as exc:  # data_config reads the --set keys alone: a key or value the user gave
+        raise cli.ConfigError(str(exc)) from None
+    # the dataset (--set data.*, else the checkpoint's own), its folders refused in one line
+    # before the model is loaded and anything is read
+    sources.located(data or TrainConfig.from_dict(read_record(args.checkpoint)["train_config"]).data)
     result = evaluate(args.checkpoint, args.regression, args.samples, args.seed,
                       log=lambda m: print(m, file=sys.stderr, flush=True), data=data, full=args.full)
     args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -251,4 +255,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Iterable
 
 from .data.folder import LABELS_FILE, FolderDataset, write_folder
+from .data.sample import CorruptFile
 from .pipeline import at_input_size
 
 FOLDER = "export-samples"
@@ -33,11 +34,19 @@ SPLIT = "test"  # every line of both folders
 def chosen(train, val_samples: Iterable, input_size: int, count: int = CHECK_SAMPLES) -> tuple[list, list]:
     """(check samples, calibration samples): the first ``count`` (at most CHECK_SAMPLES)
     validation samples with the target present, and the first CALIBRATION_SAMPLES training
-    samples, at the model's input size. ``val_samples`` is read only as far as needed."""
+    samples whose files read (a corrupt one is skipped, as the pack skips it), at the model's
+    input size. ``val_samples`` is read only as far as needed."""
     present = (replace(at_input_size(s, input_size), meta={}) for s in val_samples if s.present)
     check = list(itertools.islice(present, min(count, CHECK_SAMPLES)))
-    calibration = [replace(at_input_size(train[i], input_size), meta={"present": train[i].present})
-                   for i in range(min(CALIBRATION_SAMPLES, len(train)))]
+    calibration = []
+    for i in range(len(train)):
+        try:
+            sample = train[i]
+        except CorruptFile:  # the pack skipped it (model/trainset.py, which names it): so do these
+            continue
+        calibration.append(replace(at_input_size(sample, input_size), meta={"present": sample.present}))
+        if len(calibration) == CALIBRATION_SAMPLES:
+            break
     if not check:
         raise ValueError("no validation sample has its target present, and the export checks a bundle on them: "
                          "label more images with the target present, or name validation keys of your own "

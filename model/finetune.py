@@ -18,12 +18,12 @@ measured to do.
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import replace
 from pathlib import Path
 
+from . import cli
 from .config import RefitConfig, TrainConfig, apply_overrides
-from .data.sources import SYNTHETIC
+from .data.sources import SYNTHETIC, DataConfig
 from .refit import refit
 from .train import WEIGHTS, read_record, train
 
@@ -52,9 +52,11 @@ REFIT_STEPS = 3000
 
 
 def finetune_config(start: str | Path, overrides: list[str]) -> TrainConfig:
-    """The start model's training configuration, then RECIPE, then ``overrides``."""
+    """The start model's training configuration, then RECIPE, then ``overrides``. The data
+    keys are the overrides' alone: the start's (a Cornell model's ``data.prompt``, a
+    Grasp-Anything++ model's ``annotations_root``) describe what it trained on, not yours."""
     record = read_record(start)
-    cfg = replace(TrainConfig.from_dict(record["train_config"]), init_from=str(start), **RECIPE)
+    cfg = replace(TrainConfig.from_dict(record["train_config"]), init_from=str(start), data=DataConfig(), **RECIPE)
     cfg = apply_overrides(cfg, overrides)
     if cfg.data.source == SYNTHETIC:
         raise ValueError("give the data to fine-tune on, e.g. --set data.source=folder --set data.root=PHOTOS "
@@ -77,23 +79,23 @@ def finetune(cfg: TrainConfig, refit_steps: int = REFIT_STEPS, resume: bool = Fa
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Fine-tune a trained model.pt on your own data (model.finetune's RECIPE).")
+    parser = cli.Parser(description="Fine-tune a trained model.pt on your own data (model.finetune's RECIPE).")
     parser.add_argument("--start", default=DEFAULT_START, help=f"the model.pt to start from ({DEFAULT_START})")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     parser.add_argument("--refit-steps", type=int, default=REFIT_STEPS,
                         help=f"stage 2's steps ({REFIT_STEPS}; 0: stage 1 alone, into run_dir)")
     parser.add_argument("--resume", action="store_true", help="go on from the run's checkpoints")
     args = parser.parse_args(argv)
-    if not Path(args.start).exists():
-        parser.error(f"--start {args.start}: no such model.pt")
+    if not Path(args.start).is_file():
+        raise cli.UserError(f"--start {args.start}: no such model.pt; give one written by model.train (default {DEFAULT_START})")
+    if args.refit_steps < 0:
+        raise cli.UserError(f"--refit-steps must be 0 or more, got {args.refit_steps}")
     try:
         cfg = finetune_config(args.start, args.set)
-    except ValueError as exc:
-        parser.error(str(exc))
-    if args.refit_steps < 0:
-        parser.error(f"--refit-steps must be 0 or more, got {args.refit_steps}")
+    except ValueError as exc:  # finetune_config refuses the start file or the keys given: the user's to fix
+        raise cli.ConfigError(str(exc)) from None
     finetune(cfg, args.refit_steps, resume=args.resume)
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

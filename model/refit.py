@@ -22,7 +22,6 @@ again on validation; the record keeps the first stage's ``train_config`` and add
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import os
@@ -36,14 +35,16 @@ from torch import nn
 
 from core.manifest import sha256_of
 
-from . import export_samples, trainset
+from . import cli, export_samples, trainset
 from .config import RefitConfig, TrainConfig, apply_overrides
+from .data.sources import located
 from .losses import head_losses, mean_is_grasp
 from .networks import LLGD
 from .predict import Predictor
 from .stream import WeightedDraws, batch_of, pad_grasps, to_batch
 from .text import TextFeatures
-from .train import CHECKPOINT, WEIGHTS, ema_update, head_options, load_weights, lr_at, save_weights, tune_time_points, validate
+from .train import (CHECKPOINT, WEIGHTS, ema_update, head_options, load_weights, lr_at, read_record, save_weights,
+                    tune_time_points, validate)
 
 CONDITIONS = "conditions.npz"
 REPLAY_CONDITIONS = "replay_conditions.npz"
@@ -216,12 +217,19 @@ def refit(rcfg: RefitConfig, resume: bool = False) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = cli.Parser(description=__doc__.split("\n")[0])
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a RefitConfig field")
     parser.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
     args = parser.parse_args(argv)
-    refit(apply_overrides(RefitConfig(), args.set).checked(), resume=args.resume)
+    rcfg = apply_overrides(RefitConfig(), args.set).checked()
+    if not Path(rcfg.checkpoint).is_file():
+        raise cli.UserError(f"checkpoint={rcfg.checkpoint}: no such file; give the model.pt of a model.train run "
+                            "(--set checkpoint=runs/NAME/model.pt)")
+    # the stage-1 run's dataset, read to find (or make again) its pack: its folders are
+    # refused in one line here, before the refit starts
+    located(TrainConfig.from_dict(read_record(rcfg.checkpoint)["train_config"]).data)
+    refit(rcfg, resume=args.resume)
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -189,6 +189,38 @@ def _from_pretrained(cls, folder: Path, where: str) -> nn.Module:
     return model.eval().requires_grad_(False)
 
 
+def image_resolution(spec: str) -> int:
+    """A pretrained image tower's resolution, from its folder's config alone (the weights are
+    not read): what ``model.input_size`` follows where it is not given, known when a run
+    starts, so that a wrong folder or size is refused before any packing. The config is
+    the class's that ImageTower loads (transformers' defaults filled in), so the two agree."""
+    kind, folder = parse_spec(spec, IMAGE_KINDS)
+    if folder is None:
+        raise TowerError(f"image tower {kind!r} is our own encoder (model/networks.py), not a pretrained one")
+    where = f"{kind} image tower {folder}"
+    _check_folder(kind, folder, "image")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # as _from_pretrained: nothing is looked up
+    from transformers import AutoConfig, CLIPVisionConfig
+
+    try:  # CLIPVisionConfig reads a whole CLIP folder's vision_config
+        config = (CLIPVisionConfig if kind == "clip" else AutoConfig).from_pretrained(str(folder), local_files_only=True)
+    except Exception as exc:  # as in _from_pretrained: whatever transformers raises, one line
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise TowerError(f"{where}: transformers could not read its config.json: {first}") from exc
+    if not hasattr(config, "image_size") or not hasattr(config, "patch_size"):
+        raise TowerError(f"{where}: config.json's model_type {config.model_type!r} has no image_size and patch_size")
+    return _geometry(config, where)[0]
+
+
+def _geometry(config, where: str) -> tuple[int, int]:
+    """(resolution, patch) of a vision config: square, the resolution a multiple of the patch."""
+    resolution = _square(config.image_size, "image_size", where)
+    patch = _square(config.patch_size, "patch_size", where)
+    if resolution % patch:
+        raise TowerError(f"{where}: image_size {resolution} is not a multiple of patch_size {patch}")
+    return resolution, patch
+
+
 def _square(value, what: str, where: str) -> int:
     if isinstance(value, (list, tuple)):
         if len(set(value)) != 1:
@@ -220,10 +252,7 @@ class ImageTower(nn.Module):
         cfg = self.model.config
         self.model_type = cfg.model_type
         self.dim = cfg.hidden_size
-        self.resolution = _square(cfg.image_size, "image_size", where)
-        self.patch = _square(cfg.patch_size, "patch_size", where)
-        if self.resolution % self.patch:
-            raise TowerError(f"{where}: image_size {self.resolution} is not a multiple of patch_size {self.patch}")
+        self.resolution, self.patch = _geometry(cfg, where)
         self.grid = self.resolution // self.patch
         # tokens before the patches: the CLS token, then DINOv2's registers where it has them
         self.n_special = 1 + getattr(cfg, "num_register_tokens", 0)

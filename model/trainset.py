@@ -18,8 +18,13 @@ to disk in pieces of ``shard_samples`` samples, so that training streams them fr
                                          (networks.ImageFeatures): its patch tokens of each image
     meta.json       the pack's identity, the shard's sample range and each file's size
 
-``index.json`` lists the shards with their sample counts and named-part counts; it is
-written last, so a pack without it is unfinished. A shard is written to ``shard-K.tmp/``
+``index.json`` lists the shards with their sample counts and named-part counts, the samples
+skipped for a corrupt file (``skipped``: each one's index in the source, file and error; also
+in its shard's meta.json, so a resumed pack keeps them) and what the source's reader left out
+of its split (``left_out``, by reason); it is written last, so a pack without it is
+unfinished. A sample whose file is corrupt (``CorruptFile``: a truncated image, ``.pt`` or
+pickle) is left out of its shard, whose rows stay dense, up to ``max_corrupt`` of the samples;
+beyond, the pack stops (``CorruptFilesError``) and names them. A shard is written to ``shard-K.tmp/``
 and renamed when complete: an interrupted pack redoes only its unfinished shards. A shard
 whose identity (format, source, input size, encoding, text encoder, image tower if any,
 shard size) is not the pack's, or whose files are not the size its meta.json says, is refused, never read.
@@ -33,6 +38,7 @@ import json
 import os
 import shutil
 import sys
+import warnings
 from collections import Counter
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -42,6 +48,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from .data import sources
+from .data.sample import CorruptFile, DatasetLayoutError
 from .data.synthetic import DATASET_VERSION, SyntheticDataset
 from .data.synthetic.prompts import named_part
 from .pipeline import ENCODING, anchor_of, at_input_size, grasps_to_model, model_image, transform_for
@@ -51,12 +58,20 @@ SHARD_SAMPLES = 1000  # ~49 MB of 128-px images a shard: few enough files at 1M 
 INDEX = "index.json"
 ARRAYS = ("images", "grasps", "offsets", "anchors", "present", "prompt_ids", "part_ids", "text", "text_offsets")
 TOKENS = "image_tokens"  # the array a pack for a frozen image tower adds
+MAX_CORRUPT = 0.001  # TrainConfig.max_corrupt's default: the share of samples a pack may skip for a corrupt file
+SHOWN = 5  # corrupt files a message names
 
 _SOURCE = None  # the dataset being packed: set before the pool forks, read by its workers
 
 
 class ShardError(Exception):
     """A pack that must not be read: stale (another identity) or half-written."""
+
+
+class CorruptFilesError(DatasetLayoutError):
+    """More of the source's samples have a corrupt file than ``max_corrupt`` allows: a
+    dataset's fault, said in one line with the files to replace (a DatasetLayoutError, as a
+    layout mistake is)."""
 
 
 def caches_image_tokens(cfg) -> bool:
@@ -86,17 +101,25 @@ def folder_name(split: str, seed: int, size: int, input_size: int, tag: str = ""
 
 def source_folder_name(source: str, digest: str, size: int, input_size: int, tag: str = "") -> str:
     """The same for a dataset read from disk: ``digest`` (``source_digest``) names its
-    folders, split and keys in order."""
+    folders, split, keys in order and what each sample is read from."""
     encoding = ENCODING.name.replace("/", "-")
     return f"{source}-{digest[:16]}-n{size}-{input_size}px-{encoding}{tag}-shards"
 
 
-def source_digest(folders: dict[str, Any], keys: Iterable[str]) -> str:
+def source_digest(folders: dict[str, Any], keys: Iterable[str], content: Iterable[Any] | None = None) -> str:
     """sha256 of ``json.dumps({"data": folders, "keys": [*keys]}, sort_keys=True)``, fed a
-    key at a time: a million keys are never one list and one string (~0.2 GB)."""
+    key at a time: a million keys are never one list and one string (~0.2 GB). With
+    ``content`` (the reader's ``iter_content``: each sample's labels held in memory and the
+    name, size and modification time of each file it reads), ``, "content": [...]`` follows
+    the keys, fed a record at a time too: a label, prompt, mask or image changed on disk
+    names another pack, so that a stale one is never read."""
     h = hashlib.sha256(('{"data": ' + json.dumps(folders, sort_keys=True) + ', "keys": [').encode())
     for i, key in enumerate(keys):
         h.update(((", " if i else "") + json.dumps(key)).encode())
+    if content is not None:
+        h.update(b'], "content": [')
+        for i, record in enumerate(content):
+            h.update(((", " if i else "") + json.dumps(record)).encode())
     h.update(b"]}")
     return h.hexdigest()
 
@@ -123,19 +146,26 @@ def part_of(sample, synthetic: bool) -> str:
     return str(sample.meta.get("part") or "")
 
 
-def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], dict[str, int], int]:
+def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], dict[str, int], int, list[dict]]:
     """Render samples [start, stop) of the source into ``tmp``: everything but the text
-    features, which the parent computes. Returns (k, the shard's distinct prompts, its
-    named-part counts, its grasp count)."""
+    features, which the parent computes. A sample whose file is corrupt (``CorruptFile``,
+    and nothing else) is left out: the shard's rows are the samples read, in order. Returns
+    (k, the shard's distinct prompts, its named-part counts, its grasp count, the samples
+    skipped: index, file, error)."""
     k, start, stop, input_size, tmp = job
     out = Path(tmp)
     images = np.lib.format.open_memmap(out / "images.npy", "w+", np.uint8, (stop - start, input_size, input_size, 3))
     vectors, prompts, present, anchors, part_of_sample = [], [], [], [], []
     synthetic = isinstance(_SOURCE, SyntheticDataset)
-    for j, i in enumerate(range(start, stop)):
-        s = _SOURCE[i]
+    skipped: list[dict[str, Any]] = []
+    for i in range(start, stop):
+        try:
+            s = _SOURCE[i]
+        except CorruptFile as exc:  # a damaged file of the dataset's: counted, and the limit checked by build
+            skipped.append({"index": i, "file": exc.path, "error": exc.reason[:300]})
+            continue
         part_of_sample.append(part_of(s, synthetic))
-        images[j] = model_image(s.image, input_size)
+        images[len(vectors)] = model_image(s.image, input_size)  # the next row: skipped samples take none
         v = grasps_to_model(s.grasps, transform_for(s.image, input_size)).astype(np.float32).reshape(-1, 6)
         vectors.append(v)
         anchors.append(anchor_of(v))
@@ -143,6 +173,8 @@ def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], di
         present.append(s.present)
     images.flush()
     del images
+    if skipped:
+        _keep_rows(out / "images.npy", len(vectors))
     distinct = sorted(set(prompts))
     prompt_index = {p: i for i, p in enumerate(distinct)}
     parts = sorted(set(part_of_sample))
@@ -154,7 +186,47 @@ def _pack_shard(job: tuple[int, int, int, int, str]) -> tuple[int, list[str], di
     np.save(out / "part_ids.npy", np.array([parts.index(p) for p in part_of_sample], np.int32))
     (out / "prompts.json").write_text(json.dumps(distinct))
     (out / "parts.json").write_text(json.dumps(parts))
-    return k, distinct, dict(Counter(part_of_sample)), sum(len(v) for v in vectors)
+    return k, distinct, dict(Counter(part_of_sample)), sum(len(v) for v in vectors), skipped
+
+
+def _keep_rows(path: Path, n: int) -> None:
+    """Cut the memory-mapped ``.npy`` at ``path`` to its first ``n`` rows (the samples read,
+    where some were skipped), a shard's worth at a time, through a file renamed over it."""
+    full = np.load(path, mmap_mode="r")
+    part = path.with_name("kept-" + path.name)
+    kept = np.lib.format.open_memmap(part, "w+", full.dtype, (n, *full.shape[1:]))
+    kept[:] = full[:n]
+    kept.flush()
+    del kept, full
+    os.replace(part, path)
+
+
+def _corrupt_line(skipped: list[dict[str, Any]], size: int) -> str:
+    """How many samples were skipped for a corrupt file, and the first files."""
+    files = list(dict.fromkeys(s["file"] for s in skipped))
+    shown = ", ".join(files[:SHOWN]) + (f" and {len(files) - SHOWN} more" if len(files) > SHOWN else "")
+    return (f"{len(skipped)} of {size} samples ({len(skipped) / max(size, 1):.2%}) skipped: a file of theirs is corrupt "
+            f"({len(files)} file{'s' if len(files) > 1 else ''}: {shown}; e.g. {skipped[0]['error']})")
+
+
+def _check_corrupt(skipped: list[dict[str, Any]], size: int, max_corrupt: float, folder: Path) -> None:
+    """CorruptFilesError where more than ``max_corrupt`` of the ``size`` samples were skipped."""
+    if len(skipped) > max_corrupt * size:
+        raise CorruptFilesError(
+            f"{_corrupt_line(skipped, size)}: more than max_corrupt={max_corrupt:g} allows, so the pack at {folder} "
+            f"stopped; replace those files or drop their samples (the dataset then names another pack), or raise the limit "
+            f"(--set max_corrupt={max(2 * len(skipped) / max(size, 1), 0.01):.2g}: the pack goes on from its finished shards)")
+
+
+def data_record(index: dict[str, Any]) -> list[str]:
+    """The lines a pack's ``index`` gives the log about what it could not hold: the samples
+    skipped for a corrupt file, and what the source's reader left out of its split."""
+    lines = []
+    if index.get("skipped"):
+        lines.append(_corrupt_line(index["skipped"], index["samples"] + len(index["skipped"])) + "; all in index.json")
+    if index.get("left_out"):
+        lines.append("left out by the reader: " + ", ".join(f"{n} {why}" for why, n in index["left_out"].items()))
+    return lines
 
 
 def _finish_shard(tmp: Path, final: Path, distinct: list[str], text_features, meta: dict[str, Any],
@@ -163,7 +235,8 @@ def _finish_shard(tmp: Path, final: Path, distinct: list[str], text_features, me
     images), then its meta.json, then rename it into place: the rename is what makes it
     complete."""
     feats = text_features.encode(distinct)
-    np.save(tmp / "text.npy", np.concatenate(feats).astype(np.float16))
+    np.save(tmp / "text.npy", np.concatenate(feats).astype(np.float16) if feats
+            else np.zeros((0, text_features.dim), np.float16))  # every sample of the shard skipped
     np.save(tmp / "text_offsets.npy", np.concatenate([[0], np.cumsum([len(f) for f in feats])]).astype(np.int64))
     arrays = ARRAYS
     if image_features is not None:
@@ -221,12 +294,15 @@ def _checked_meta(shard: Path, identity: dict[str, Any]) -> dict[str, Any]:
 
 
 def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, text_features=None, log=print,
-          shard_samples: int = SHARD_SAMPLES, image_features=None) -> Path:
+          shard_samples: int = SHARD_SAMPLES, image_features=None, max_corrupt: float = MAX_CORRUPT) -> Path:
     """Read, pack and embed every sample of ``dataset`` (an indexable of ``Sample``s) into
     shards under ``out_dir/name``, with a frozen image tower's tokens where
     ``image_features`` (``networks.ImageFeatures``) is given. A complete pack is left as it
     is; an unfinished one goes on from its finished shards (each checked); a stale one is
-    refused (ShardError)."""
+    refused (ShardError). Samples with a corrupt file are skipped, logged and recorded, up
+    to ``max_corrupt`` of them (a share of ``len(dataset)``); beyond, CorruptFilesError,
+    checked as each shard finishes. What ``dataset.left_out`` (a reader's) counts is logged
+    and recorded too."""
     global _SOURCE
     folder = Path(out_dir) / name
     identity = identity_of(name, input_size, text_features.name, shard_samples,
@@ -236,6 +312,8 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
         if index.get("identity") != identity:
             raise ShardError(f"{folder} is stale: it was packed as {json.dumps(index.get('identity'))}, this pack is "
                              f"{json.dumps(identity)}; remove it and pack again")
+        for line in data_record(index):
+            log(f"{folder.name}: {line}")
         return folder
     folder.mkdir(parents=True, exist_ok=True)
     size = len(dataset)
@@ -257,6 +335,8 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
             jobs.append((k, start, stop, input_size, str(tmp)))
     if len(jobs) < len(ranges):
         log(f"packing {folder}: {len(ranges) - len(jobs)} of {len(ranges)} shards are already packed")
+    skipped = lambda: [x for meta in shards for x in meta.get("skipped", [])]  # noqa: E731 (in shard order)
+    _check_corrupt(skipped(), size, max_corrupt, folder)  # a resumed pack counts its finished shards' too
     if jobs:
         from tqdm import tqdm
 
@@ -265,24 +345,30 @@ def build(out_dir: Path, name: str, dataset, input_size: int, workers: int = 2, 
         _SOURCE = dataset
         try:
             with get_context("fork").Pool(workers) as pool:
-                for k, distinct, parts, grasps in pool.imap_unordered(_pack_shard, jobs):
+                for k, distinct, parts, grasps, left in pool.imap_unordered(_pack_shard, jobs):
                     start, stop = ranges[k]
-                    meta = {"identity": identity, "shard": k, "start": start, "stop": stop, "samples": stop - start,
-                            "grasps": grasps, "parts": parts}
+                    meta = {"identity": identity, "shard": k, "start": start, "stop": stop,
+                            "samples": stop - start - len(left), "grasps": grasps, "parts": parts, "skipped": left}
                     _finish_shard(folder / (_shard_name(k) + ".tmp"), folder / _shard_name(k), distinct, text_features, meta,
                                   image_features)
                     _give_back_freed_memory()
                     shards[k] = meta
                     bar.update(stop - start)
+                    if left:
+                        bar.write(f"shard {k}: " + _corrupt_line(left, stop - start))
+                        _check_corrupt(skipped(), size, max_corrupt, folder)
         finally:
             _SOURCE = None
             bar.close()
-    index = {"identity": identity, "samples": size, "grasps": sum(s["grasps"] for s in shards),
+    index = {"identity": identity, "samples": sum(s["samples"] for s in shards), "grasps": sum(s["grasps"] for s in shards),
              "shards": [{"name": _shard_name(k), "samples": s["samples"], "grasps": s["grasps"], "parts": s["parts"]}
-                        for k, s in enumerate(shards)]}
+                        for k, s in enumerate(shards)],
+             "skipped": skipped(), "left_out": dict(getattr(dataset, "left_out", None) or {})}
     (folder / (INDEX + ".tmp")).write_text(json.dumps(index, indent=1))
     os.replace(folder / (INDEX + ".tmp"), folder / INDEX)
-    log(f"packed {size} samples, {index['grasps']} grasps, in {len(shards)} shards at {folder}")
+    log(f"packed {index['samples']} samples, {index['grasps']} grasps, in {len(shards)} shards at {folder}")
+    for line in data_record(index):
+        log(f"{folder.name}: {line}")
     return folder
 
 
@@ -438,13 +524,15 @@ def build_for(cfg, name: str, dataset, text_features, log=print) -> Path:
 
     image_features = ImageFeatures(cfg.model) if caches_image_tokens(cfg) else None
     return build(Path(cfg.cache_dir), name, dataset, cfg.model.input_size, cfg.data_workers, text_features, log,
-                 cfg.shard_samples, image_features)
+                 cfg.shard_samples, image_features, cfg.max_corrupt)
 
 
-def pack(cfg, text_features, log=print) -> tuple[Path, Path | None]:
+def pack(cfg, text_features, log=print, training=None) -> tuple[Path, Path | None]:
     """Pack ``cfg``'s training set (and its replay set, with ``cfg.replay``) into
-    ``cfg.cache_dir``, or go on packing them: (the pack, the replay pack or None)."""
-    name, source, _ = training_source(cfg)
+    ``cfg.cache_dir``, or go on packing them: (the pack, the replay pack or None).
+    ``training``: what ``training_source(cfg)`` returned, where the caller has it (the
+    reader's index and the pack's digest are built once: minutes at 1M samples)."""
+    name, source, _ = training or training_source(cfg)
     folder = build_for(cfg, name, source, text_features, log)
     if not cfg.replay:
         return folder, None
@@ -456,17 +544,22 @@ def main(argv: list[str] | None = None) -> None:
     """``python -m model.trainset --set data.source=... [--set ...]``: pack a training
     configuration's training set ahead of training, with the same keys as model.train
     (which packs it too where it is missing, and finds it packed here)."""
-    import argparse
+    from dataclasses import replace
 
+    from .cli import Parser
     from .config import load_config
+    from .data.sources import located
     from .data.sources import describe
     from .text import TextFeatures
 
-    parser = argparse.ArgumentParser(description="Pack the training set of a model.train configuration into shards.")
+    parser = Parser(description="Pack the training set of a model.train configuration into shards.")
     parser.add_argument("--config", help="JSON file with TrainConfig fields")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     args = parser.parse_args(argv)
     cfg = load_config(args.config, args.set)
+    # as model.train settles them: the input size the pack is named by, the dataset's folders
+    cfg = replace(cfg, model=cfg.model.resolved())
+    located(cfg.data)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     log(f"data: {describe(cfg.data)}")
     _large_blocks_from_mmap()  # set before packing: the forked workers inherit it
@@ -485,7 +578,9 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     at the model's input size (``pipeline.at_input_size``). A run that replays synthetic
     scenes (``cfg.replay``, a fine-tune) validates on them too, in the same share (at most
     ``val_samples``): its time points are tuned for what it must keep as well as for what
-    it learns."""
+    it learns. The name's digest covers what each training sample is read from (the
+    reader's ``iter_content``), so a label changed on disk names another pack. A validation
+    sample with a corrupt file is skipped with a warning naming it, as the pack skips one."""
     data, size = cfg.data, cfg.model.input_size
     if data.source == sources.SYNTHETIC:
         name = folder_name("train", cfg.train_seed, cfg.train_samples, size, features_tag(cfg))
@@ -494,11 +589,17 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
     train, val = sources.train_and_validation(data)
     folders = {k: str(Path(v).resolve()) if v and k in ("root", "annotations_root", "splits_dir") else v
                for k, v in data.to_dict().items()}
-    digest = source_digest(folders, train.iter_keys())
+    digest = source_digest(folders, train.iter_keys(), train.iter_content())
     replayed = min(cfg.val_samples, round(len(val) * cfg.replay / (1 - cfg.replay)))
 
     def validation():
-        yield from (at_input_size(s, size) for s in val)
+        for i in range(len(val)):
+            try:
+                sample = val[i]
+            except CorruptFile as exc:  # one damaged file of a thousand must not stop the run either
+                warnings.warn(f"validation sample {i} skipped: {exc}", stacklevel=2)
+                continue
+            yield at_input_size(sample, size)
         if replayed:
             yield from SyntheticDataset("train", replayed, seed=cfg.val_seed)
 
@@ -506,4 +607,7 @@ def training_source(cfg) -> tuple[str, Any, Callable[[], Iterable]]:
 
 
 if __name__ == "__main__":
-    main()
+    from .cli import run
+
+    # run as __main__, this module's ShardError is not model.trainset's, which run() knows
+    run(main, ShardError)

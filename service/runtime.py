@@ -165,7 +165,7 @@ class Bundle:
         return Encoded(c.condition, c.presence, c.consistency, c.score, truncated)
 
     def text_features(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """(B, L, 384) token features of the frozen text encoder."""
+        """(B, L, T) token features of the frozen text encoder, T its width (the manifest's ``text.dim``)."""
         return self._run_text({"input_ids": ids, "attention_mask": mask})[0]
 
     def run_condition(self, images: np.ndarray, features: np.ndarray, mask: np.ndarray) -> Condition:

@@ -12,7 +12,7 @@ from typing import Callable, Sequence, TypeVar
 import cv2
 import numpy as np
 
-from model.data.sample import DatasetLayoutError
+from model.data.sample import CorruptFile, DatasetLayoutError
 
 # The prompt of every sample of a source without language (Cornell, Jacquard), unless the
 # reader is given another one (``prompt=``). One fixed sentence: these datasets name no
@@ -132,20 +132,56 @@ def examples(items: Sequence[str], n: int = 3) -> str:
 
 
 def read_rgb(path: str | os.PathLike[str]) -> np.ndarray:
-    """The image at ``path`` as (H, W, 3) RGB uint8; ValueError naming it if unreadable."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """The image at ``path`` as (H, W, 3) RGB uint8; ``CorruptFile`` (a ValueError) naming
+    it if it cannot be read or decoded, or is a JPEG cut short: libjpeg decodes one with a
+    warning and grey where the data ends, so cv2 gives it as an image. Read once, decoded
+    from the bytes (cv2.imdecode: the pixels of cv2.imread, EXIF orientation included)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as exc:  # gone or unreadable since the reader listed it (an I/O error, permissions)
+        raise CorruptFile(path, f"could not read image: {exc.strerror or exc}") from exc
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
-        raise ValueError(f"{path}: could not read or decode image")
+        raise CorruptFile(path, "could not read or decode image")
+    if _jpeg_cut_short(data):
+        raise CorruptFile(path, "the JPEG ends before its end-of-image marker (a truncated file: "
+                                "its lower part would be grey)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def _jpeg_cut_short(data: bytes) -> bool:
+    """Whether ``data`` is a JPEG with no end-of-image marker (FF D9) after its first scan:
+    the header's segments are walked by their lengths to the start of scan, after which FF
+    appears unescaped only as a marker. Not the file's last bytes: a phone's motion photo
+    appends a video after the marker. Anything else (another format, a header it cannot
+    walk) is left to the decoder."""
+    if data[:2] != b"\xff\xd8":
+        return False
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            return False
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            pos += 2
+        elif marker == 0xDA:  # start of scan: the entropy-coded data follows its header
+            return data.find(b"\xff\xd9", pos + 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")) < 0
+        else:
+            pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+    return False
+
+
 def read_png_mask(path: str | os.PathLike[str], shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool: nonzero pixels of the mask image at ``path`` (any channel); ValueError
-    naming it if unreadable or not ``shape`` (masks are never resized: a mask of another
-    size is a labelling mistake, not something to guess)."""
+    """(H, W) bool: nonzero pixels of the mask image at ``path`` (any channel); CorruptFile
+    naming it if it will not decode (the packer skips and counts such a sample), ValueError if
+    it is not ``shape`` (masks are never resized: a mask of another size is a labelling
+    mistake, not something to guess)."""
     arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if arr is None:
-        raise ValueError(f"{path}: could not read or decode mask image")
+        raise CorruptFile(path, "could not read or decode mask image")
     if arr.ndim == 3:
         arr = arr[..., :3]  # an alpha channel is not the mask (it is often 255 everywhere)
     mask = arr != 0 if arr.ndim == 2 else (arr != 0).any(axis=2)

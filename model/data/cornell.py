@@ -179,5 +179,9 @@ class CornellDataset(Reader):
         }
         return Sample(image=read_rgb(item.image), prompt=self.prompt, grasps=list(item.grasps), mask=None, meta=meta)
 
+    def _files(self, item: _Item) -> tuple[Path, ...]:
+        """The cpos file (read at construction) and the image (``Reader.iter_content``)."""
+        return self.root / f"{item.rel}cpos.txt", item.image
+
     def __repr__(self) -> str:
         return f"CornellDataset({str(self.root)!r}, split={self.split!r})"

@@ -60,7 +60,7 @@ from model.data.common import (
     scan,
 )
 from model.data.grasp_anything import v1_is_test_key
-from model.data.sample import DatasetLayoutError, Reader, Sample
+from model.data.sample import CorruptFile, DatasetLayoutError, Reader, Sample
 
 SOURCE = "folder"
 LABELS_FILE = "labels.jsonl"
@@ -156,6 +156,8 @@ class FolderDataset(Reader):
         if item.mask is not None:
             try:
                 mask = read_png_mask(self.root / item.mask, image.shape[:2])
+            except CorruptFile as exc:  # a damaged file, which the packer skips: kept a CorruptFile
+                raise CorruptFile(exc.path, f"{exc.reason} ({self.labels_path}, line {item.line})") from None
             except ValueError as exc:
                 raise ValueError(f"{self.labels_path}, line {item.line}: {exc}") from None
         meta = {
@@ -169,6 +171,14 @@ class FolderDataset(Reader):
         }
         grasps = [Grasp(*g) for g in item.grasps]
         return Sample(image=image, prompt=item.prompt, grasps=grasps, mask=mask, meta=meta)
+
+    def _labels(self, item: _Line) -> list:
+        """The line's labels as read (``Reader.iter_content``): a grasp or prompt corrected in
+        labels.jsonl names another pack."""
+        return [item.prompt, item.grasps, item.part, item.mask]
+
+    def _files(self, item: _Line) -> tuple[Path, ...]:
+        return (self.root / item.key,) + ((self.root / item.mask,) if item.mask is not None else ())
 
     def __repr__(self) -> str:
         return f"FolderDataset({str(self.root)!r}, split={self.split!r})"

@@ -6,17 +6,20 @@ Layouts (see ``model/data/splits/README.md`` and ``docs/grasp-anything.md``):
   ``prompt/<hash>.pkl`` or ``scene_description/<hash>.pkl`` = ``(scene prompt, queries)``,
   optional ``mask/<hash>_<obj>.npy``. Split key = label stem ``<hash>_<obj>``. The prompt of
   a sample is ``"grasp the " + queries[obj]``.
-- ``grasp-anything++``: ``image/<hash>.jpg``, ``positive_grasp/`` or ``grasp_label/``
-  holding ``<hash>_<obj>_<part>.pt``, ``grasp_instructions/<hash>_<obj>_<part>.pkl`` (the
+- ``grasp-anything++``: ``image/<hash>.jpg``, ``grasp_label_positive/`` (as released),
+  ``positive_grasp/`` (LGD's loader) or ``grasp_label/`` (an older release) holding
+  ``<hash>_<obj>_<part>.pt``, ``grasp_instructions/<hash>_<obj>_<part>.pkl`` (the
   instruction sentence, which is the prompt), optional ``prompt/<hash>.pkl`` and masks in
-  ``mask/`` or ``part_mask/`` (``<label stem>.npy``, else ``<hash>_<obj>.npy``). Split key =
-  ``<hash>_<obj>``.
+  ``part_mask/`` or ``mask/`` (``<label stem>.npy`` only: a whole object's mask is not a
+  part's). Split key = ``<hash>_<obj>``.
 
 Splits: Grasp-Anything++ publishes ``train`` (train_seen.txt), ``test_seen`` and
 ``test_unseen``. Grasp-Anything publishes only ``seen`` and ``unseen``; we also offer
 ``train`` / ``test_seen``, a fixed division of ``seen`` by key hash (:func:`v1_is_test_key`:
 a key is a test key when ``int(sha256(key).hexdigest()[:8], 16) % 10 == 0``, so about
-``TEST_FRACTION`` = 10% of seen keys), and ``test_unseen`` = ``unseen``.
+``TEST_FRACTION`` = 10% of seen keys), and ``test_unseen`` = ``unseen``. Lists of one's own
+(``splits_dir``, ``<split>.txt``) are read as written, never divided, and every key they
+list must have a label file (else :class:`DatasetLayoutError`, as for the other readers).
 
 Label rows are ``[quality, x, y, w, h, theta]`` with theta in degrees clockwise on screen;
 :func:`label_rows_to_grasps` turns them into ``Grasp(x, y, w, h, angle=-theta)``.
@@ -29,6 +32,7 @@ import os
 import warnings
 from array import array
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -37,8 +41,8 @@ import numpy as np
 
 from core.grasp import Grasp
 from model.data.safe_pickle import load_pickle
-from model.data.common import MAX_LISTED, found
-from model.data.sample import DatasetLayoutError, Reader, Sample
+from model.data.common import MAX_LISTED, found, read_rgb, split_file
+from model.data.sample import CorruptFile, DatasetLayoutError, Reader, Sample, stamp
 
 V1 = "grasp-anything"
 V2 = "grasp-anything++"
@@ -91,17 +95,18 @@ ALL = "all"  # every annotated key that is in no test list (``data.train=all``)
 
 def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> "SplitOrder":
     """Key -> position of one split's list: the shipped list, or with ``splits_dir`` a list
-    of one's own (``<split>.txt``, else the shipped file's name, one key a line). Readers keep
-    this order, so a list written in a generator's index order is read back in it. Read
-    each time, not cached, and kept as arrays: the full train list is a million keys (~0.3 GB
-    as a dict, ~90 MB as arrays), which a reader needs only while it builds its index."""
+    of one's own, taken as written (``<split>.txt``, one key a line; where the release's
+    file is the whole split, such as ``train_seen.txt`` for Grasp-Anything++'s ``train``,
+    that name is read too). Only the shipped ``seen`` list is divided by
+    :func:`v1_is_test_key`: a list of one's own already says which keys are in the split.
+    Readers keep this order, so a list written in a generator's index order is read back in
+    it. Read each time, not cached, and kept as arrays: the full train list is a million
+    keys (~0.3 GB as a dict, ~90 MB as arrays), which a reader needs only while it builds
+    its index."""
     names = _SPLITS[_check_version(version)]
     filename, want_test = names.get(split, (f"{split}.txt", None))
     if splits_dir:
-        own = Path(splits_dir) / f"{split}.txt"
-        path = own if own.exists() else Path(splits_dir) / filename
-        if not path.exists():
-            raise FileNotFoundError(f"split {split!r}: no {own.name} (nor {filename}) in data.splits_dir {splits_dir}")
+        path, want_test = _own_split_file(Path(splits_dir), split, filename if want_test is None else None), None
     elif split in names:
         path = SPLITS_DIR / version / filename
     else:
@@ -111,7 +116,21 @@ def split_order(version: str, split: str, splits_dir: str | os.PathLike[str] | N
         )
     with open(path, encoding="utf-8") as f:
         keys = (k for k in (line.strip() for line in f) if k and (want_test is None or v1_is_test_key(k) == want_test))
-        return SplitOrder(_bytes_array(keys))
+        return SplitOrder(_bytes_array(keys), path if splits_dir else None)
+
+
+def _own_split_file(splits_dir: Path, split: str, release_name: str | None) -> Path:
+    """``<splits_dir>/<split>.txt``, else the release's name for that whole split where it
+    has one; DatasetLayoutError naming the path and what the folder holds (as the other
+    readers' :func:`~model.data.common.split_file`) when neither is there."""
+    if release_name and not (splits_dir / f"{split}.txt").is_file() and (splits_dir / release_name).is_file():
+        return splits_dir / release_name
+    try:
+        return split_file(splits_dir, split)
+    except DatasetLayoutError as exc:
+        if release_name and release_name != f"{split}.txt":
+            raise DatasetLayoutError(f"{exc}; write it, or name it {release_name} as the release does") from None
+        raise
 
 
 def load_split_keys(version: str, split: str, splits_dir: str | os.PathLike[str] | None = None) -> frozenset[str]:
@@ -156,7 +175,8 @@ def label_rows_to_grasps(rows: Any) -> list[Grasp]:
 
 
 def load_label_file(path: str | os.PathLike[str]) -> list[Grasp]:
-    """The valid grasps of a ``.pt`` label file; an error naming the file if it has none."""
+    """The valid grasps of a ``.pt`` label file; an error naming the file if it has none
+    (``CorruptFile`` where torch cannot load it: truncated, damaged, not a tensor file)."""
     try:
         import torch  # lazy: only label reading needs torch, ``import model.data`` does not
     except ImportError as exc:
@@ -165,8 +185,9 @@ def load_label_file(path: str | os.PathLike[str]) -> list[Grasp]:
         ) from exc
     try:
         rows = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path}: could not read label tensor: {exc}") from exc
+    except Exception as exc:  # weights_only: a file that is no plain tensor fails here, unrun
+        first_line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__  # torch's run to pages
+        raise CorruptFile(path, f"could not read label tensor: {first_line}") from exc
     try:
         grasps = label_rows_to_grasps(rows)
     except ValueError as exc:
@@ -250,10 +271,12 @@ class NameSet:
 
 class SplitOrder(NameSet):
     """A split list's keys (their hashes), each with its first place in the list, what a
-    reader sorts its samples by; iterated, the keys in the list's order."""
+    reader sorts its samples by; iterated, the keys in the list's order. ``path`` is the
+    list of one's own it was read from (None for a shipped list): its keys must all be in
+    the dataset, where a shipped list may name keys of files a user does not have."""
 
-    def __init__(self, keys: np.ndarray) -> None:
-        self.keys = keys  # bytes, in the list's order
+    def __init__(self, keys: np.ndarray, path: Path | None = None) -> None:
+        self.keys, self.path = keys, path  # keys: bytes, in the list's order
         self.hashes, first = np.unique(_hashes(k.decode() for k in keys), return_index=True)
         self.first = first.astype(np.int64)
 
@@ -265,6 +288,11 @@ class SplitOrder(NameSet):
 
     def __iter__(self):
         return (self.keys[i].decode() for i in np.sort(self.first))
+
+    def listed(self, where: np.ndarray, n: int) -> list[str]:
+        """The first ``n`` keys, in the list's order, of those whose hash is at ``where``
+        (a mask over the sorted hashes)."""
+        return [self.keys[i].decode() for i in np.sort(self.first[where])[:n]]
 
 
 def _names(folder: Path | None):
@@ -358,7 +386,8 @@ class GraspAnythingDataset(Reader):
     given). ``version`` is None (detect from the folders), ``"grasp-anything"`` or
     ``"grasp-anything++"``. ``split``: v2 ``train`` / ``test_seen`` / ``test_unseen``;
     v1 ``seen`` / ``unseen`` / ``train`` / ``test_seen`` / ``test_unseen`` (train and
-    test_seen divide seen by :func:`v1_is_test_key`). ``on_missing="skip"`` skips, with one
+    test_seen divide the shipped seen list by :func:`v1_is_test_key`; ``splits_dir`` lists
+    are read as written). ``on_missing="skip"`` skips, with one
     warning, label files whose image or prompt/instruction file is missing; ``"error"``
     raises :class:`DatasetLayoutError`.
     """
@@ -439,7 +468,7 @@ class GraspAnythingDataset(Reader):
         )
 
     def _index(
-        self, layout: _Layout, folders: dict[str, Path | None], order: dict[str, int] | None,
+        self, layout: _Layout, folders: dict[str, Path | None], order: SplitOrder | None,
         excluded: frozenset[str], on_missing: str,
     ) -> _Index:
         label_dir, text_dir, mask_dir = folders["labels"], folders["text"], folders["masks"]
@@ -456,6 +485,9 @@ class GraspAnythingDataset(Reader):
         text_kind = "prompt" if layout.version == V1 else "instruction"
         missing: dict[str, list[str]] = {"image": [], text_kind: []}
         n_lacking = 0  # label files lacking a needed file (one lacking both counts once)
+        # which of the list's keys (by their sorted hashes) have a label file: one without is
+        # unknown, where one whose label files lack an instruction is left out, not unknown
+        labelled = np.zeros(len(order) if order is not None else 0, bool)
         for row, stem in enumerate(label_stems):
             stem = stem.decode()
             parsed = _parse_stem(stem, layout.version)
@@ -463,8 +495,14 @@ class GraspAnythingDataset(Reader):
                 continue  # not <hash>_<obj>[_<part>]: cannot be in any split
             image_id, object_id, part = parsed
             key = _key(image_id, object_id)
-            if (key not in order) if order is not None else (key in excluded):
-                continue
+            if order is None:
+                if key in excluded:
+                    continue
+            else:
+                listed = order.index(key)  # where its hash is; -1: not in the split
+                if listed < 0:
+                    continue
+                labelled[listed] = True
             suffix = next((k for k, s in enumerate(IMAGE_SUFFIXES) if image_id + s in images), None)
             text = _text_file(stem, image_id, layout.version)
             if suffix is None:
@@ -479,8 +517,21 @@ class GraspAnythingDataset(Reader):
             # a Grasp-Anything++ part mask matches its full stem only: the base release's
             # ``<hash>_<obj>.npy`` beside it is the whole object's
             masked.append(f"{stem}.npy" in masks)
-            positions.append(order[key] if order is not None else 0)
+            positions.append(int(order.first[listed]) if order is not None else 0)
 
+        if order is not None and order.path is not None and not len(order):
+            raise DatasetLayoutError(f"{order.path}: lists no key (one <hash>_<obj> a line)")
+        if order is not None and order.path is not None and not labelled.all():
+            # as the other readers' own lists (model.data.common.read_split_order): a key the
+            # dataset lacks is a mistake in the list, not a sample to do without
+            n_unknown = int((~labelled).sum())
+            shown = ", ".join(order.listed(~labelled, MAX_LISTED)) + (", ..." if n_unknown > MAX_LISTED else "")
+            have = [n.decode() for n in label_stems[:3]]
+            raise DatasetLayoutError(
+                f"{order.path}: {n_unknown} of its {len(order)} keys are not in this {layout.version} dataset "
+                f"(no label file in {label_dir}; e.g. {shown}); its label files look like "
+                + (", ".join(f"{n}.pt" for n in have) if have else "nothing (there is none)")
+            )
         selected = len(kept) + n_lacking
         if selected == 0:
             examples = ", ".join(f"{n.decode()}.pt" for n in label_stems[:MAX_LISTED]) or "none"
@@ -540,6 +591,25 @@ class GraspAnythingDataset(Reader):
         }
         return Sample(image=image, prompt=prompt, grasps=load_label_file(item.label), mask=mask, meta=meta)
 
+    def _files(self, item: _Item) -> tuple[str, ...]:
+        """What ``_sample`` reads (``Reader.iter_content``: the pack's name stamps them)."""
+        return (item.label, item.image, item.text) + ((item.mask,) if item.mask else ())
+
+    def iter_content(self, indices=None):
+        """``Reader.iter_content``'s records, made from the index's arrays without an
+        ``_Item`` a sample: its Path joins took 23 of the 60 µs a sample cost, a minute at a
+        million (a test holds the two equal)."""
+        index, version = self._items, self.version
+        label_dir, image_dir, text_dir = str(index.label_dir), str(index.image_dir), str(index.text_dir)
+        mask_dir = str(index.mask_dir) if index.mask_dir is not None else ""
+        cached = lru_cache(maxsize=1024)(stamp)  # a scene's image (and a v1 scene's prompt) once
+        for i in range(len(index)) if indices is None else indices:
+            stem = index.stems[i].decode()
+            image_id = _parse_stem(stem, version)[0]
+            files = [f"{label_dir}/{stem}.pt", f"{image_dir}/{image_id}{IMAGE_SUFFIXES[index.suffixes[i]]}",
+                     f"{text_dir}/{_text_file(stem, image_id, version)}"] + ([f"{mask_dir}/{stem}.npy"] if index.masked[i] else [])
+            yield [None, [cached(f) for f in files]]
+
     def __repr__(self) -> str:
         return f"GraspAnythingDataset({str(self.root)!r}, split={self.split!r}, version={self.version!r})"
 
@@ -566,17 +636,14 @@ def _text_file(stem: str, image_id: str, version: str) -> str:
 
 
 def _read_image(path: str) -> np.ndarray:
-    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{path}: could not read or decode image")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return read_rgb(path)  # CorruptFile where it cannot be decoded or is a JPEG cut short
 
 
 def _read_mask(path: str, shape: tuple[int, int]) -> np.ndarray:
     try:
         arr = np.load(path, allow_pickle=False)  # no pickle: a mask file cannot run code
-    except Exception as exc:
-        raise ValueError(f"{path}: could not read mask: {exc}") from exc
+    except Exception as exc:  # truncated or damaged: skipped by the packer, as an image would be
+        raise CorruptFile(path, f"could not read mask: {exc}") from exc
     arr = np.squeeze(arr)
     if arr.ndim != 2:
         raise ValueError(f"{path}: mask must be 2-D, got shape {arr.shape}")

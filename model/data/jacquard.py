@@ -184,5 +184,9 @@ class JacquardDataset(Reader):
         }
         return Sample(image=image, prompt=self.prompt, grasps=grasps, mask=mask, meta=meta)
 
+    def _files(self, item: _Item) -> tuple[Path, ...]:
+        """What ``_sample`` reads (``Reader.iter_content``)."""
+        return (item.path("grasps.txt"), item.path("RGB.png")) + ((item.path("mask.png"),) if item.key in self._masks else ())
+
     def __repr__(self) -> str:
         return f"JacquardDataset({str(self.root)!r}, split={self.split!r})"

@@ -8,7 +8,9 @@ we unpickle with a ``find_class`` that allows only the few globals plain data ne
 - ``_codecs.encode``, which protocols 0-2 use to rebuild ``bytes`` objects.
 
 Lists, dicts, tuples, str, bytes (protocol >= 3), numbers, booleans and None need no global
-at all. Everything else raises :class:`UnsafePickleError`.
+at all. Everything else raises :class:`UnsafePickleError`. A file that is not a whole pickle
+(truncated, damaged, unreadable) raises :class:`CorruptPickleError`, a ``CorruptFile``: the
+packer skips that sample and counts it, where a refused global stops it.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import io
 import os
 import pickle
 from typing import Any
+
+from model.data.sample import CorruptFile
 
 # (module, name) pairs that rebuild plain data and nothing else. "__builtin__" is the
 # Python 2 spelling that old pickles carry (our find_class sees the raw module name).
@@ -33,6 +37,10 @@ _ALLOWED = frozenset(
 
 class UnsafePickleError(pickle.UnpicklingError):
     """A pickle asked for a global outside the plain-data allow-list."""
+
+
+class CorruptPickleError(pickle.UnpicklingError, CorruptFile):
+    """A pickle that cannot be read: truncated, damaged or unreadable (``path`` names it)."""
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
@@ -57,11 +65,14 @@ def loads(data: bytes, *, source: str = "<bytes>") -> Any:
     except UnsafePickleError:
         raise
     except Exception as exc:  # truncated or corrupt data: say which file it was
-        raise pickle.UnpicklingError(f"{source}: could not unpickle: {exc}") from exc
+        raise CorruptPickleError(source, f"could not unpickle: {exc}") from exc
 
 
 def load_pickle(path: str | os.PathLike[str]) -> Any:
     """Read and unpickle the file at ``path`` allowing only plain data."""
-    with open(path, "rb") as f:
-        data = f.read()
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as exc:  # gone or unreadable since the reader listed it (an I/O error, permissions)
+        raise CorruptPickleError(path, f"could not read: {exc.strerror or exc}") from exc
     return loads(data, source=os.fspath(path))

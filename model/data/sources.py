@@ -12,7 +12,8 @@ source is one new module and one line in ``SOURCES``.
     data.train            official (the source's train split) or all (every key in no test list)
     data.val_split        "" (validation_count of the training keys by key hash,
                           taken out of training) or the name of a split list in data.splits_dir
-    data.prompt           the prompt of every sample of a source without language (cornell, jacquard)
+    data.prompt           the prompt of every sample of a source without language (cornell, jacquard;
+                          not given: DEFAULT_PROMPT); refused for the others, whose samples have their own
 
 The synthetic source keeps its own keys (``train_samples``, ``train_seed``, ``val_samples``,
 ``val_seed`` in the training config): its scenes are drawn, not read.
@@ -27,8 +28,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..cli import ConfigError
 from .common import DEFAULT_PROMPT
-from .sample import Sample
+from .sample import DatasetLayoutError, Sample
 
 SYNTHETIC = "synthetic"
 VAL_MAX = 1000  # validation keys at most ...
@@ -39,6 +41,10 @@ VAL_FLOOR = 50
 VAL_FLOOR_SHARE = 0.2
 
 
+# The sources without language, whose readers give every sample one prompt (data.prompt).
+PROMPT_SOURCES = ("cornell", "jacquard")
+
+
 @dataclass
 class DataConfig:
     source: str = SYNTHETIC
@@ -47,20 +53,38 @@ class DataConfig:
     splits_dir: str = ""
     train: str = "official"
     val_split: str = ""
-    prompt: str = DEFAULT_PROMPT
+    prompt: str = ""  # "": not given (PROMPT_SOURCES then use DEFAULT_PROMPT); refused for other sources
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "DataConfig":
+        """A recorded ``data`` section. Records written while ``prompt`` defaulted to
+        DEFAULT_PROMPT hold it for every source: there it was never given, so it reads as
+        not given (a value the user set, refused by :meth:`checked`, was never recorded:
+        it is refused before a run starts)."""
+        d = dict(d)
+        if d.get("prompt") == DEFAULT_PROMPT and d.get("source", SYNTHETIC) not in PROMPT_SOURCES:
+            d["prompt"] = ""
+        return cls(**d)
+
     def checked(self) -> "DataConfig":
         if self.source not in SOURCES:
-            raise ValueError(f"data.source must be one of {', '.join(SOURCES)}, got {self.source!r}")
+            raise ConfigError(f"data.source must be one of {', '.join(SOURCES)}, got {self.source!r}")
         if self.train not in ("official", "all"):
-            raise ValueError(f"data.train must be 'official' or 'all', got {self.train!r}")
+            raise ConfigError(f"data.train must be 'official' or 'all', got {self.train!r}")
         if self.source != SYNTHETIC and not self.root:
-            raise ValueError(f"data.source={self.source} needs data.root, the dataset's folder")
+            raise ConfigError(f"data.source={self.source} needs data.root, the dataset's folder")
         if self.train == "all" and self.source not in ("grasp-anything", "grasp-anything++"):
-            raise ValueError("data.train=all applies to grasp-anything and grasp-anything++ only")
+            raise ConfigError("data.train=all applies to grasp-anything and grasp-anything++ only")
+        if self.prompt and self.source not in PROMPT_SOURCES:
+            # silently ignored, it would leave the user believing the prompts were theirs
+            raise ConfigError(f"data.prompt applies to {' and '.join(PROMPT_SOURCES)} only (sources without language); "
+                             f"data.source={self.source} gives each sample its own prompt: drop data.prompt")
+        if self.prompt and not self.prompt.strip():
+            raise ConfigError(f"data.prompt must be a sentence, got {self.prompt!r}; "
+                             f"leave it out for {DEFAULT_PROMPT!r}")
         return self
 
 
@@ -84,13 +108,13 @@ def _grasp_anything(version: str) -> Callable[[DataConfig, str], Any]:
 def _cornell(data: DataConfig, split: str):
     from .cornell import CornellDataset
 
-    return CornellDataset(data.root, split, splits_dir=data.splits_dir or None, prompt=data.prompt)
+    return CornellDataset(data.root, split, splits_dir=data.splits_dir or None, prompt=data.prompt or DEFAULT_PROMPT)
 
 
 def _jacquard(data: DataConfig, split: str):
     from .jacquard import JacquardDataset
 
-    return JacquardDataset(data.root, split, splits_dir=data.splits_dir or None, prompt=data.prompt)
+    return JacquardDataset(data.root, split, splits_dir=data.splits_dir or None, prompt=data.prompt or DEFAULT_PROMPT)
 
 
 def _folder(data: DataConfig, split: str):
@@ -125,7 +149,7 @@ def located(data: DataConfig) -> DataConfig:
     for key in ("root", "annotations_root", "splits_dir"):
         path = getattr(data.checked(), key)
         if path and not Path(path).is_dir():
-            raise ValueError(f"data.{key}: {path} is not a folder")
+            raise ConfigError(f"data.{key}: {path} is not a folder")
     return data
 
 
@@ -153,6 +177,16 @@ class Subset:
         want[self.indices] = True
         return (k for k, w in zip(self.reader.iter_keys(), want) if w)
 
+    def iter_content(self):
+        """The reader's content records (``Reader.iter_content``: what names the pack) of the
+        kept samples only, in order: a changed validation sample does not rename the pack."""
+        return self.reader.iter_content(self.indices)
+
+    @property
+    def left_out(self) -> dict[str, int]:
+        """The reader's: what its split had but cannot yield (the pack records it)."""
+        return self.reader.left_out
+
     def __len__(self) -> int:
         return len(self.indices)
 
@@ -171,7 +205,7 @@ def validation_keys(keys: Sequence[str]) -> set[str]:
     by the keys alone, not by their order or Python's hash seed."""
     distinct = sorted(set(keys), key=lambda k: hashlib.sha256(k.encode()).hexdigest())
     if len(distinct) < 2:
-        raise ValueError(f"the training split has {len(distinct)} key(s): at least 2 are needed, one to validate on")
+        raise DatasetLayoutError(f"the training split has {len(distinct)} key(s): at least 2 are needed, one to validate on")
     return set(distinct[: validation_count(len(distinct))])
 
 
@@ -192,7 +226,7 @@ def train_and_validation(data: DataConfig) -> tuple[Subset, Subset]:
         val = Subset(reader, [i for i, k in enumerate(keys) if k in held])
         train = Subset(reader, [i for i, k in enumerate(keys) if k not in held])
     if not len(train):
-        raise ValueError(f"{data.source} at {data.root}: no training sample is left once the validation keys are out")
+        raise DatasetLayoutError(f"{data.source} at {data.root}: no training sample is left once the validation keys are out")
     return train, val
 
 

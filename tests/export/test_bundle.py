@@ -325,3 +325,129 @@ def test_cuda_is_refused_where_onnx_runtime_has_no_cuda_provider():
     assert providers("cuda", ["CUDAExecutionProvider", "CPUExecutionProvider"]) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
     with pytest.raises(DeviceError, match="no CUDA execution provider.*serve-gpu"):
         providers("cuda", ["AzureExecutionProvider", "CPUExecutionProvider"])
+
+
+# --- where the export writes: --out is replaced only when it is a bundle, and only by a
+# bundle that passed its checks (export/bundle.py: check_out, staging_folder, install) -----
+
+
+def contents(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder``, by its relative path: to compare a folder byte for byte."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def beside(out: Path) -> list[str]:
+    """What an export left beside ``out`` (a staging folder, a bundle set aside)."""
+    return sorted(p.name for p in out.parent.iterdir() if p.name.startswith(out.name + ".export-"))
+
+
+def refused(capsys, argv: list[str]) -> str:
+    """The export's one-line refusal of ``argv``, with exit status 2, as ``python -m export``
+    runs it (through model.cli)."""
+    from model import cli
+
+    with pytest.raises(SystemExit) as stop:
+        cli.run(lambda: export_main(argv))
+    err = capsys.readouterr().err.strip()
+    assert stop.value.code == 2 and err and "\n" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("case", ["own folder", "dot", "stray file", "a file"])
+def test_out_that_is_not_a_bundle_is_refused_and_left_untouched(bundle_dir, tmp_path, monkeypatch, capsys, case):
+    """``--out .`` in a checkout deleted the checkout: a folder that is neither empty nor a
+    bundle is never replaced, nor is a bundle beside a file of someone else's, nor a file."""
+    checkpoint = str(bundle_dir.parent / "model.pt")
+    mine = tmp_path / "mine"
+    if case == "stray file":
+        shutil.copytree(bundle_dir, mine)
+        (mine / "notes.txt").write_text("mine")
+    elif case == "a file":
+        mine = tmp_path / "mine.txt"
+        mine.write_text("mine")
+    else:
+        (mine / "src").mkdir(parents=True)
+        (mine / "README.md").write_text("a checkout")
+        (mine / "src" / "code.py").write_text("print('mine')\n")
+    before = contents(mine) if mine.is_dir() else mine.read_bytes()
+    out = str(mine)
+    if case == "dot":
+        monkeypatch.chdir(mine)
+        out = "."
+    err = refused(capsys, ["--checkpoint", checkpoint, "--out", out, "--parity-samples", "6"])
+    assert f"--out {out}: " in err and ("is a file" if case == "a file" else "refusing to replace") in err
+    assert (contents(mine) if mine.is_dir() else mine.read_bytes()) == before
+    assert beside(mine) == []
+
+
+def test_a_failed_parity_leaves_the_previous_bundle_byte_for_byte(bundle_dir, tmp_path):
+    """Parity fails for real (every difference measured against a tolerance no float32 graph
+    meets): the bundle that was at --out is left as it was, the failed one nowhere."""
+    out = tmp_path / "bundle"
+    shutil.copytree(bundle_dir, out)
+    before = contents(out)
+    code = export_main(["--checkpoint", str(bundle_dir.parent / "model.pt"), "--out", str(out), "--parity-samples", "6",
+                        "--parity-tolerance", "1e-12", "--version", "0.4.0"])  # another version: another manifest
+    assert code == 1
+    assert contents(out) == before and load_manifest(out).version == "0.3.0"
+    assert beside(out) == []  # its staging folder removed
+    report = report_of(out)
+    assert not report["parity"]["passed"] and report["parity"]["tolerance"] == 1e-12 and report["installed"] is False
+
+
+def test_a_successful_export_replaces_an_old_bundle(bundle_dir, tmp_path):
+    """The old bundle is replaced by the new one (another version here), and what an
+    interrupted export left beside it is cleaned up."""
+    out = tmp_path / "bundle"
+    shutil.copytree(bundle_dir, out)
+    (tmp_path / "bundle.export-tmp-4242").mkdir()  # an export killed while writing
+    (tmp_path / "bundle.export-tmp-4242" / "text.onnx").write_bytes(b"half")
+    unrelated = tmp_path / "bundle-notes"  # not the export's: named otherwise
+    unrelated.mkdir()
+    assert export_main(["--checkpoint", str(bundle_dir.parent / "model.pt"), "--out", str(out), "--parity-samples", "6",
+                        "--version", "0.4.0"]) == 0
+    m = load_manifest(out)  # every file verifies against the new manifest
+    assert m.version == "0.4.0" and {p.name for p in out.iterdir()} == set(m.files) | {"manifest.json"}
+    old = load_manifest(bundle_dir).files
+    assert m.files == old  # the same graphs: only the manifest's version differs
+    assert beside(out) == [] and unrelated.is_dir() and report_of(out)["installed"] is True
+
+
+def test_a_bundle_set_aside_by_an_export_killed_between_its_renames_is_put_back(bundle_dir, tmp_path):
+    """``install`` moves the old bundle aside, renames the new one in and removes the old.
+    Killed between the renames, no folder is at --out: the next export first puts the old
+    bundle back (and drops the unfinished new one), so a failure after it leaves the old."""
+    from export.bundle import check_out, install, staging_folder
+
+    out = tmp_path / "bundle"
+    shutil.copytree(bundle_dir, tmp_path / "bundle.export-old-4242")
+    shutil.copytree(bundle_dir, tmp_path / "bundle.export-tmp-4242")
+    target = check_out(out)
+    staged = staging_folder(target)
+    assert contents(out) == contents(bundle_dir) and beside(out) == [staged.name]
+    (staged / "manifest.json").write_text("{}")  # whatever the new export writes
+    install(staged, target)  # the old one aside, the new one in, the old one removed
+    assert contents(out) == {"manifest.json": b"{}"} and beside(out) == []
+
+
+@pytest.mark.parametrize("case", ["no checkpoint", "not a checkpoint", "no export-samples", "no evaluation", "report inside"])
+def test_the_exports_user_mistakes_are_one_line_and_exit_2(bundle_dir, tmp_path, capsys, case):
+    checkpoint, out = bundle_dir.parent / "model.pt", tmp_path / "bundle"
+    extra: list[str] = []
+    if case == "no checkpoint":
+        checkpoint, named = tmp_path / "runs" / "model.pt", "no such file"
+    elif case == "not a checkpoint":
+        checkpoint, named = tmp_path / "model.pt", "not an LLGD weights file"
+        checkpoint.write_text("not torch")
+    elif case == "no export-samples":  # a run of real data whose samples were not kept beside its model.pt
+        record = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        record["train_config"]["data"] |= {"source": "folder", "root": str(tmp_path / "photos")}
+        checkpoint, named = tmp_path / "run" / "model.pt", "export-samples"
+        checkpoint.parent.mkdir()
+        torch.save(record, checkpoint)
+    elif case == "no evaluation":
+        extra, named = ["--evaluation", str(tmp_path / "evaluation.json")], "evaluation.json"
+    else:
+        extra, named = ["--report", str(out / "report.json")], "inside the bundle folder"
+    err = refused(capsys, ["--checkpoint", str(checkpoint), "--out", str(out), *extra])
+    assert named in err and not out.exists()

@@ -22,9 +22,11 @@ from model.data.grasp_anything import (
     TEST_FRACTION,
     DatasetLayoutError,
     GraspAnythingDataset,
+    held_out_keys,
     label_rows_to_grasps,
     load_split_keys,
     split_names,
+    split_order,
     v1_is_test_key,
 )
 from model.data.sample import Sample
@@ -387,8 +389,87 @@ def test_own_split_lists_keep_their_order_and_all_leaves_out_the_test_lists(tmp_
     assert ds.keys == [k for k in reversed(keys) for _ in range(2)]  # the list's order, parts together
     every = GraspAnythingDataset(images, "all", annotations_root=ann, version="grasp-anything++", splits_dir=lists)
     assert set(every.keys) == set(keys[1:])
-    with pytest.raises(FileNotFoundError, match="no val.txt"):
+    with pytest.raises(DatasetLayoutError,
+                       match=r"no split list .*val\.txt \(it holds test_seen.txt, test_unseen.txt, train.txt\)"):
         GraspAnythingDataset(images, "val", annotations_root=ann, version="grasp-anything++", splits_dir=lists)
+
+
+# Real seen keys on both sides of the v1 hash rule, so that a list the rule filtered would lose some.
+V1_RULE_TEST = [k for k in V1_SEEN if v1_is_test_key(k)][:3]
+V1_RULE_TRAIN = [k for k in V1_SEEN if not v1_is_test_key(k)][:3]
+
+
+def _write_lists(folder: Path, **lists: list[str]) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for split, keys in lists.items():
+        (folder / f"{split}.txt").write_text("".join(f"{k}\n" for k in keys))
+    return folder
+
+
+def test_v1_own_split_lists_are_taken_as_written(tmp_path):
+    # the base release's layout (grasp_label_positive/, scene_description/, mask/ beside image/)
+    # with lists of one's own that mix keys the hash rule puts in train and in test_seen:
+    # they are the split as listed, in the list's order, never divided again by the rule
+    unseen = V1_UNSEEN[:2]
+    build_v1(tmp_path / "ga", "scene_description", keys=[*V1_RULE_TEST, *V1_RULE_TRAIN, *unseen])
+    train = [V1_RULE_TRAIN[1], V1_RULE_TEST[0], V1_RULE_TRAIN[0], V1_RULE_TEST[1]]
+    test_seen = [V1_RULE_TRAIN[2], V1_RULE_TEST[2]]
+    lists = _write_lists(tmp_path / "splits", train=train, test_seen=test_seen, test_unseen=unseen[:1])
+    for split, keys in (("train", train), ("test_seen", test_seen), ("test_unseen", unseen[:1])):
+        assert GraspAnythingDataset(tmp_path / "ga", split, splits_dir=lists).keys == keys
+        assert list(split_order("grasp-anything", split, lists)) == keys
+    # data.train=all: every key in neither test list of one's own, whichever side of the rule
+    assert held_out_keys("grasp-anything", lists) == {*test_seen, unseen[0]}
+    every = GraspAnythingDataset(tmp_path / "ga", "all", splits_dir=lists)
+    assert sorted(every.keys) == sorted([*train, unseen[1]])
+    # the shipped lists (no splits_dir) still divide seen by the rule
+    assert GraspAnythingDataset(tmp_path / "ga", "train").keys == sorted(V1_RULE_TRAIN)
+    assert GraspAnythingDataset(tmp_path / "ga", "test_seen").keys == sorted(V1_RULE_TEST)
+
+
+def test_own_split_lists_errors_are_the_other_readers(tmp_path):
+    # as Cornell, Jacquard and folder (model.data.common.read_split_order): a missing list names
+    # its path and what the folder holds, a key without a label file is counted and named
+    build_v1(tmp_path / "ga", keys=[*V1_RULE_TEST, *V1_RULE_TRAIN])
+    lists = _write_lists(tmp_path / "splits", train=[*V1_RULE_TRAIN, FAKE_KEY, "not_a_key"], test_seen=V1_RULE_TEST)
+    with pytest.raises(DatasetLayoutError, match=r"2 of its 5 keys are not in this grasp-anything dataset") as e:
+        GraspAnythingDataset(tmp_path / "ga", "train", splits_dir=lists)
+    message = str(e.value)
+    assert str(lists / "train.txt") in message and f"e.g. {FAKE_KEY}, not_a_key)" in message
+    assert f"{sorted([*V1_RULE_TEST, *V1_RULE_TRAIN])[0]}.pt" in message  # what its label files look like
+    with pytest.raises(DatasetLayoutError, match=r"no split list .*seen\.txt \(it holds test_seen.txt, train.txt\)"):
+        GraspAnythingDataset(tmp_path / "ga", "seen", splits_dir=lists)
+    with pytest.raises(DatasetLayoutError,
+                       match=r"no split list .*test_unseen\.txt .*; write it, or name it unseen\.txt"):
+        GraspAnythingDataset(tmp_path / "ga", "all", splits_dir=lists)  # held out: every test list
+    with pytest.raises(DatasetLayoutError, match=r"no split list .*nowhere.train\.txt \(that folder does not exist\)"):
+        GraspAnythingDataset(tmp_path / "ga", "train", splits_dir=tmp_path / "nowhere")
+    (lists / "test_seen.txt").write_text("\n")
+    with pytest.raises(DatasetLayoutError, match=r"test_seen\.txt: lists no key"):
+        GraspAnythingDataset(tmp_path / "ga", "test_seen", splits_dir=lists)
+    # the release's own name for a whole split is read as well: unseen.txt for test_unseen
+    (lists / "unseen.txt").write_text(f"{V1_RULE_TRAIN[0]}\n")
+    assert GraspAnythingDataset(tmp_path / "ga", "test_unseen", splits_dir=lists).keys == [V1_RULE_TRAIN[0]]
+
+
+def test_own_split_keys_without_instructions_are_left_out_not_unknown(tmp_path):
+    # Grasp-Anything++'s public test release lacks the instructions of part of its label
+    # files: a listed key whose label files have no instruction is skipped and counted,
+    # only a key with no label file at all is unknown
+    images, ann = tmp_path / "grasp-anything", tmp_path / "grasp-anything++"
+    keys = [*V2_TEST_KEYS, V2_TRAIN_KEY]
+    build_as_released(images, ann, keys)
+    for part in ("skin", "stem"):
+        (ann / "grasp_instructions" / f"{keys[1]}_{part}.pkl").unlink()
+    lists = _write_lists(tmp_path / "splits", test_seen=keys)
+    with pytest.warns(UserWarning, match="2 of 6 label files"):
+        ds = GraspAnythingDataset(images, "test_seen", annotations_root=ann, version="grasp-anything++",
+                                  on_missing="skip", splits_dir=lists)
+    assert ds.keys == [keys[0], keys[0], keys[2], keys[2]] and ds.left_out == {"no instruction file": 2}
+    (lists / "test_seen.txt").write_text("\n".join([*keys, FAKE_KEY]) + "\n")
+    with pytest.raises(DatasetLayoutError, match=rf"1 of its 4 keys .*e\.g\. {FAKE_KEY}\)"):
+        GraspAnythingDataset(images, "test_seen", annotations_root=ann, version="grasp-anything++",
+                             on_missing="skip", splits_dir=lists)
 
 
 def test_the_index_of_a_large_split_holds_about_a_hundred_bytes_a_sample(tmp_path):

@@ -85,11 +85,33 @@ def test_a_few_steps_with_each_encoder_kind_make_the_losses_fall(folders, tmp_pa
     assert len(preds) == len(samples)
 
 
-def test_a_tower_needs_the_input_size_of_its_resolution_and_a_folder(folders, tmp_path):
+def test_the_input_size_follows_the_tower_where_it_is_not_given(folders, tmp_path):
+    """``model.encoder=clip:DIR`` alone trains: the input size is the tower's resolution,
+    recorded as a number in the run's config, the pack's name and the weights; our CNN keeps 128."""
+    keys = [k for k in TINY if not k.startswith("model.input_size=")]
+    cfg = apply_overrides(TrainConfig(), keys + [f"model.encoder=clip:{folders['clip']}", "max_steps=2",
+                                                 f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}"])
+    assert cfg.model.input_size == 0  # not given
+    weights = train(cfg)
+    size = IMAGE["image_size"]
+    assert load_weights(weights)[2]["model_config"]["input_size"] == size
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["input_size"] == size
+    assert [p.name for p in (tmp_path / "cache").glob(f"*-{size}px-*")]
+    from model.networks import ModelConfig
+
+    # the built-ins keep 128, as the default model was trained (its recorded config: the same bundle)
+    default = json.loads((Path(__file__).parents[2] / "models" / "default" / "config.json").read_text())["model"]
+    assert ModelConfig().resolved().input_size == ModelConfig(encoder="vit").resolved().input_size == 128
+    assert ModelConfig().resolved().to_dict() | default == ModelConfig().resolved().to_dict()
+    assert ModelConfig(input_size=96).resolved().input_size == 96
+
+
+def test_a_tower_refuses_another_input_size_and_needs_a_folder(folders, tmp_path):
     cfg = apply_overrides(TrainConfig(), TINY + ["model.input_size=64", f"model.encoder=clip:{folders['clip']}",
                                                  f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}"])
-    with pytest.raises(ValueError, match="input_size must be .*32"):
+    with pytest.raises(ValueError, match=f"model.input_size=64 does not fit .*resolution is {IMAGE['image_size']}"):
         train(cfg)
+    assert not (tmp_path / "cache").exists()  # refused before any packing
     missing = tmp_path / "no-such-clip"
     cfg = apply_overrides(TrainConfig(), TINY + [f"model.encoder=clip:{missing}", f"run_dir={tmp_path / 'run2'}", f"cache_dir={tmp_path / 'cache'}"])
     with pytest.raises(TowerError, match=f"{missing}: no such folder") as e:

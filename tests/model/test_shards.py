@@ -257,8 +257,9 @@ def test_a_replay_share_of_every_batch_comes_from_the_replay_pack(whole, tmp_pat
 
 
 def test_a_source_pack_is_named_by_its_keys_fed_one_at_a_time_as_by_their_list():
-    """``source_digest`` hashes the keys as they stream; its digest is that of the JSON of
-    the whole list (what named the packs before), so a pack made before is still found."""
+    """``source_digest`` hashes the keys as they stream; without content records its digest
+    is that of the JSON of the whole list (what named the packs before the names covered
+    what each sample is read from: tests/model/test_pack_identity.py)."""
     import hashlib
     import json
 

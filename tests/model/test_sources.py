@@ -5,20 +5,27 @@ in the Grasp-Anything++ or folder layout reads and packs back to the same grasps
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
+import torch
 
 from core.grasp import as_array
 from model import trainset
 from model.config import TrainConfig, apply_overrides
 from model.data.folder import FolderDataset
 from model.data.grasp_anything import GraspAnythingDataset
+from model.data.common import DEFAULT_PROMPT
+from model.data.sample import DatasetLayoutError
 from model.data.sources import SOURCES, VAL_MAX, DataConfig, evaluation_splits, open_split, train_and_validation, validation_keys
 from model.data.synthetic import SyntheticDataset
 from model.data.synthetic.copy import at_release_size
 from model.data.synthetic.copy import main as copy_main
 
 TRAIN, VAL, TEST = 24, 6, 6
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _copy(tmp_path_factory, layout: str):
@@ -78,7 +85,7 @@ def test_validation_keys_are_fixed_by_the_keys_alone():
     assert validation_keys(list(reversed(keys)) + keys[:50]) == chosen  # order and repeats do not matter
     assert len(validation_keys([f"k{i}" for i in range(100_000)])) == VAL_MAX
     assert len(validation_keys(["a", "b"])) == 1
-    with pytest.raises(ValueError, match="at least 2"):
+    with pytest.raises(DatasetLayoutError, match="at least 2"):
         validation_keys(["only"])
 
 
@@ -134,3 +141,65 @@ def test_the_folder_copy_reads_back_with_its_absent_targets(folder_copy):
     data = DataConfig(source="folder", root=str(folder_copy), splits_dir=str(folder_copy / "splits"), val_split="val")
     t, v = train_and_validation(data)
     assert (len(t), len(v)) == (TRAIN, VAL)
+
+
+# --------------------------------------------------------------------------- data.prompt
+
+
+def _write_cornell(root: Path, n: int = 10) -> Path:
+    """Cornell as released: ``<dd>/pcdXXXXr.png`` with ``pcdXXXXcpos.txt`` beside it (4 corner lines ``x y``)."""
+    (root / "01").mkdir(parents=True)
+    for i in range(n):
+        assert cv2.imwrite(str(root / "01" / f"pcd{100 + i:04d}r.png"), np.full((24, 32, 3), 90, np.uint8))
+        (root / "01" / f"pcd{100 + i:04d}cpos.txt").write_text("10 10\n20 10\n20 14\n10 14\n")
+    return root
+
+
+def _write_jacquard(root: Path, n: int = 10) -> Path:
+    """Jacquard as released: ``<hash>/<k>_<hash>_RGB.png`` with ``<k>_<hash>_grasps.txt`` (``x;y;θ;opening;jaws``)."""
+    folder = root / "Jacquard_Dataset_0" / "1a2b3c"
+    folder.mkdir(parents=True)
+    for k in range(n):
+        assert cv2.imwrite(str(folder / f"{k}_1a2b3c_RGB.png"), np.full((24, 32, 3), 90, np.uint8))
+        (folder / f"{k}_1a2b3c_grasps.txt").write_text("12;12;30;8;4\n")
+    return root
+
+
+@pytest.mark.parametrize("source", ["synthetic", "folder", "grasp-anything", "grasp-anything++"])
+@pytest.mark.parametrize("prompt", ["grasp the mug", DEFAULT_PROMPT])
+def test_data_prompt_is_refused_where_the_samples_have_their_own(source, prompt):
+    # a prompt given for a source whose samples carry their own was silently ignored; given on
+    # purpose it is refused, even when it is the sentence Cornell and Jacquard default to
+    overrides = [f"data.source={source}", f"data.prompt={prompt}"] + ([] if source == "synthetic" else ["data.root=."])
+    with pytest.raises(ValueError) as e:
+        apply_overrides(TrainConfig(), overrides).checked()
+    assert str(e.value) == ("data.prompt applies to cornell and jacquard only (sources without language); "
+                            f"data.source={source} gives each sample its own prompt: drop data.prompt")
+
+
+@pytest.mark.parametrize("source, write", [("cornell", _write_cornell), ("jacquard", _write_jacquard)])
+def test_data_prompt_is_every_sample_s_prompt_of_cornell_and_jacquard(tmp_path, source, write):
+    root = write(tmp_path / source)
+    given = apply_overrides(TrainConfig(), [f"data.source={source}", f"data.root={root}",
+                                            "data.prompt=pick up the thing"]).checked().data
+    assert {s.prompt for s in open_split(given, "train")} == {"pick up the thing"}
+    # not given: the default sentence, while the config records that none was given
+    default = apply_overrides(TrainConfig(), [f"data.source={source}", f"data.root={root}"]).checked().data
+    assert default.prompt == "" and [s.prompt for s in open_split(default, "test")] == [DEFAULT_PROMPT]
+    with pytest.raises(ValueError, match="data.prompt must be a sentence, got ' '; leave it out for 'grasp the object"):
+        apply_overrides(TrainConfig(), [f"data.source={source}", f"data.root={root}", "data.prompt= "]).checked()
+
+
+def test_records_of_the_old_prompt_default_still_load():
+    # the committed default model's record (from before data sources: no data section)
+    record = torch.load(REPO / "models" / "default" / "model.pt", map_location="cpu", weights_only=True)
+    assert TrainConfig.from_dict(record["train_config"]).data == DataConfig()
+    # a data section as recorded while data.prompt defaulted to "grasp the object" for every
+    # source: there the prompt was never given, so it reads as not given
+    old = {"source": "synthetic", "root": "", "annotations_root": "", "splits_dir": "", "train": "official",
+           "val_split": "", "prompt": DEFAULT_PROMPT}
+    assert DataConfig.from_dict(old).checked() == DataConfig()
+    assert DataConfig.from_dict({**old, "source": "folder", "root": "/photos"}).checked().prompt == ""
+    assert DataConfig.from_dict({**old, "source": "cornell", "root": "/cornell"}).checked().prompt == DEFAULT_PROMPT
+    with pytest.raises(ValueError, match="data.prompt applies to cornell and jacquard only"):
+        DataConfig.from_dict({**old, "source": "folder", "root": "/photos", "prompt": "grasp the mug"}).checked()

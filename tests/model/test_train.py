@@ -17,6 +17,7 @@ from core.sampler import check_time_points
 from core.schedule import NoiseSchedule
 from model.config import TrainConfig, apply_overrides
 from model import trainset
+from model.data.sources import DataConfig
 from model.data.synthetic import DATASET_VERSION, SyntheticDataset
 from model.data.synthetic.copy import main as copy_main
 from model.finetune import RECIPE, finetune, finetune_config
@@ -259,6 +260,20 @@ def test_fine_tune_on_a_folder_of_a_new_kind_with_replay(trained, tmp_path):
         train(tiny_config(tmp_path / "synthetic", "replay=0.5", "max_steps=1"))
 
 
+def test_a_finetune_takes_its_data_from_its_keys_not_from_the_start(tmp_path):
+    """A start trained on Cornell with a prompt of its own (and annotations kept apart):
+    fine-tuning it on a folder keeps none of those data keys (data.prompt would be refused
+    for a folder, annotations_root would be read as the folder's)."""
+    record = torch.load(Path(__file__).resolve().parents[2] / "models" / "default" / WEIGHTS, map_location="cpu", weights_only=True)
+    record["train_config"] = record["train_config"] | {"data": {"source": "cornell", "root": "/data/cornell",
+                                                                "annotations_root": "/data/elsewhere",
+                                                                "prompt": "grasp the cup"}}
+    start = tmp_path / "cornell-start.pt"
+    torch.save(record, start)
+    cfg = finetune_config(start, ["data.source=folder", f"data.root={tmp_path}"])
+    assert cfg.data == DataConfig(source="folder", root=str(tmp_path))
+
+
 def test_ddp_with_two_cpu_processes(tmp_path):
     """torchrun, 2 processes, gloo: both ranks take part and stop together."""
     overrides = TINY + [f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}", "max_steps=10", "threads=1"]
@@ -274,6 +289,47 @@ def test_ddp_with_two_cpu_processes(tmp_path):
     assert rows[-1]["samples_per_s"] > 0
     model, _, record = load_weights(tmp_path / "run" / WEIGHTS)
     assert "x 2 process(es)" in record["hardware"]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_ranks_other_than_0_never_open_the_dataset(tmp_path):
+    """Only rank 0 opens the reader (its index and digest of every key) and packs; the others
+    are handed the pack's folder and read only cache_dir. Two torchrun launches of one
+    process each (two "nodes" on this machine, static rendezvous): rank 1's data.root names
+    no folder, so it fails if it opens the source (as every rank did before), and it waits
+    for rank 0's pack without a collective of torch's default timeout."""
+    photos = tmp_path / "photos"
+    copy_main(["--layout", "folder", "--out", str(photos), "--train", "40", "--val", "8", "--test", "0", "--workers", "1"])
+    keys = TINY + [f"run_dir={tmp_path / 'run'}", f"cache_dir={tmp_path / 'cache'}", "max_steps=5", "threads=1",
+                   "data.source=folder", f"data.splits_dir={photos / 'splits'}", "data.val_split=val"]
+    port, env = _free_port(), os.environ | {"OMP_NUM_THREADS": "1"}
+    nodes = []
+    for node, root in ((0, photos), (1, tmp_path / "not-on-this-node")):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node_rank", str(node), "--nproc_per_node",
+               "1", "--master_addr", "127.0.0.1", "--master_port", str(port), "-m", "model.train"]
+        for item in keys + [f"data.root={root}"]:
+            cmd += ["--set", item]
+        nodes.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                      cwd=Path(__file__).parents[2]))
+    try:
+        outs = [p.communicate(timeout=600) for p in nodes]
+    finally:
+        for p in nodes:
+            p.kill()
+    for p, (_, err) in zip(nodes, outs):
+        assert p.returncode == 0, err[-3000:]
+    assert "rank 1: waiting for rank 0 to pack the training set" in outs[1][1]
+    assert "2 process(es)" in outs[0][1] and "packed" in outs[0][1]
+    rows = [r for r in _log(tmp_path / "run") if r["kind"] == "train"]
+    assert rows[-1]["step"] == 5 and np.isfinite(rows[-1]["loss"])
+    assert "x 2 process(es)" in load_weights(tmp_path / "run" / WEIGHTS)[2]["hardware"]
 
 
 def test_detection_weight_is_karras_capped():

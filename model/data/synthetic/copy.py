@@ -34,7 +34,6 @@ from the test_seen seed: a set to fine-tune on (docs/real-data.md, "Fine-tuning"
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import pickle
 import sys
@@ -165,7 +164,9 @@ def write_folder_copy(out: Path, sets, workers: int, log=print, categories=None)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    from ...cli import Parser, UserError
+
+    parser = Parser(description=__doc__.split("\n")[0])
     parser.add_argument("--layout", choices=LAYOUTS, required=True)
     parser.add_argument("--out", type=Path, required=True, help="the folder to write (must not exist)")
     parser.add_argument("--train", type=int, default=40_000, help="training scenes (default 40,000)")
@@ -179,9 +180,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     if args.kinds and args.layout != "folder":
-        parser.error("--kinds writes the folder layout only (a fine-tuning set): add --layout folder")
+        raise UserError("--kinds writes the folder layout only (a fine-tuning set): add --layout folder")
     if args.out.exists():
-        parser.error(f"{args.out} exists: give a new folder")
+        raise UserError(f"--out {args.out} exists: give a new folder")
     (args.out / "splits").mkdir(parents=True)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     sets = _sets(args)
@@ -193,4 +194,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from ...cli import run
+
+    run(main)
