@@ -8,7 +8,7 @@ scored on 300 held-out scissors scenes and the fixed synthetic test splits, with
 share's test row beside them for the record. One draw (seed 0) at 3 steps throughout.
 
     .venv/bin/python -m bench.finetune_check                                    # the recipe's share: ~35 min on 2 idle cores
-    .venv/bin/python -m bench.finetune_check --replays 0.5,0.7,0.9              # choose among three: ~1 h 45 min
+    .venv/bin/python -m bench.finetune_check --replays 0.5,0.7,0.9              # choose among three: ~1 h 45 min one after another
     .venv/bin/python -m bench.finetune_check --steps 100 --refit-steps 100 --train 60 --test 60   # a quick look
 
 The rule (``choose``): the share whose validation harmonic mean of the two (the new kind's

@@ -31,9 +31,11 @@ DEFAULT_START = "models/default/model.pt"
 # The recipe, measured on 300 scenes of a kind the default model never saw
 # (docs/real-data.md, "Fine-tuning"):
 RECIPE = {
-    # 70 % of each batch replays the synthetic training scenes: without replay the old kinds
-    # are forgotten; 0.5 kept test_unseen within 2.98 points of the start, 0.7 within 1.9
-    "replay": 0.7,
+    # half of each batch replays the synthetic training scenes: without replay the old kinds
+    # are forgotten. Chosen on validation among 0.5, 0.7 and 0.9 (bench.finetune_check
+    # --replays 0.5,0.7,0.9: validation H of the new kind's and the synthetic success 0.772,
+    # 0.747, 0.668); on test it kept test_unseen within 0.5 points of the start
+    "replay": 0.5,
     "lr": 4e-4,  # under half of training from scratch: the start's features are adapted, not replaced
     "warmup_steps": 50,
     "min_lr": 1e-5,
@@ -45,9 +47,9 @@ RECIPE = {
 }
 # Stage 2: the heads learn to send noise to the new kind's grasps from the largest t, as the
 # start's own refit taught them for the old kinds (without it the new kind needs small time
-# points that the old kinds do badly with). Measured: test_unseen 6.8 points under the start
-# after stage 1 alone, 1.9 after 3,000 refit steps (7 min), the new kind 0.645 -> 0.687
-# (docs/real-data.md)
+# points that the old kinds do badly with). Measured at replay 0.5: test_unseen 9.8 points
+# under the start after stage 1 alone, 0.5 after 3,000 refit steps (7 min alone), the new
+# kind 0.622 -> 0.702 (docs/real-data.md)
 REFIT_STEPS = 3000
 
 

@@ -10,6 +10,7 @@ model.data.synthetic.copy for Grasp-Anything++ as released."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,9 @@ from model.data.sample import CorruptFile, Sample
 from model.data.synthetic.copy import main as copy_main
 from model.text import TextFeatures
 from model.trainset import CorruptFilesError, Shards
+
+sys.path.insert(0, str(Path(__file__).parent))  # the tests are not a package
+from interrupted import FailsAt  # noqa: E402
 
 INPUT, N, SHARD = 32, 7, 3
 BAD = 3  # the corrupt sample: in the second shard
@@ -55,21 +59,6 @@ def _photos(tmp_path: Path, image_format: str = "png") -> tuple[Path, list[str]]
 def _pack(out: Path, dataset, text, logs: list | None = None, **kw) -> Path:
     return trainset.build(out, "pack", dataset, INPUT, 1, text, log=(logs if logs is not None else []).append,
                           shard_samples=SHARD, **kw)
-
-
-class FailsAt:
-    """A dataset that stops with an error at sample ``at``: an interrupted pack."""
-
-    def __init__(self, dataset, at: int) -> None:
-        self.dataset, self.at = dataset, at
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, i: int):
-        if i == self.at:
-            raise RuntimeError("interrupted")
-        return self.dataset[i]
 
 
 @pytest.mark.parametrize("image_format", ["png", "jpg"])

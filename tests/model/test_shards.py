@@ -26,6 +26,9 @@ from model.stream import ShardStream, WeightedDraws, batch_of, loader, part_indi
 from model.text import TextFeatures
 from model.trainset import ShardError, Shards
 
+sys.path.insert(0, str(Path(__file__).parent))  # the tests are not a package
+from interrupted import FailsAt  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[2]
 SIZE, SHARD, INPUT = 50, 20, 32
 
@@ -37,21 +40,6 @@ def text() -> TextFeatures:
 
 def _pack(folder: Path, dataset, text, name="pack", shard=SHARD) -> Path:
     return trainset.build(folder, name, dataset, INPUT, 1, text, log=lambda m: None, shard_samples=shard)
-
-
-class FailsAt:
-    """A dataset that stops with an error at sample ``at``: an interrupted pack."""
-
-    def __init__(self, dataset, at: int) -> None:
-        self.dataset, self.at = dataset, at
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, i: int):
-        if i == self.at:
-            raise RuntimeError("interrupted")
-        return self.dataset[i]
 
 
 def _files(folder: Path) -> dict[str, bytes]:

@@ -234,9 +234,10 @@ def test_fine_tune_on_a_folder_of_a_new_kind_with_replay(trained, tmp_path):
                                            "log_every=1", "tune_steps=1", "warmup_steps=2"])
     assert cfg.model.to_dict() == load_weights(start)[2]["model_config"]  # the start's architecture
     # validation: the 8 scissors scenes and replayed synthetic ones in the replay's share
-    # (0.7: 8 x 0.7 / 0.3, 19)
+    # (replay r: 8 x r / (1 - r) of them)
     validation = [s.meta["dataset"] for s in trainset.training_source(cfg)[2]()]
-    assert validation == ["folder"] * 8 + [DATASET_VERSION] * 19
+    replayed = round(8 * RECIPE["replay"] / (1 - RECIPE["replay"]))
+    assert validation == ["folder"] * 8 + [DATASET_VERSION] * replayed
     final = finetune(cfg, refit_steps=5)
     run, stage1 = final.parent, final.parent / "stage1"
     config = json.loads((stage1 / "config.json").read_text())
