@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from .cli import ConfigError
-from .data import sources
 from .data.sources import SYNTHETIC, DataConfig
 from .networks import ModelConfig
+from .trainset import MAX_CORRUPT
 
 GRASP_DRAWS = ("coupled", "selective", "uniform")
 GPU_PRECISIONS = ("bf16", "fp16", "float32")
@@ -41,7 +41,7 @@ class TrainConfig:
     shard_samples: int = 1000  # samples a shard of the pack
     # the share of the samples a pack may skip for a corrupt file (a truncated image, .pt or
     # pickle: named in the log and the pack's index.json); beyond it the pack stops and lists them
-    max_corrupt: float = 0.001
+    max_corrupt: float = MAX_CORRUPT
     loader_workers: int = 1  # DataLoader processes a training process reads its batches with (0: itself)
     # a frozen pretrained image tower (model.encoder clip:/hf:, encoder_train_layers 0): its
     # patch tokens are packed once (image_tokens.npy) and training runs the fusion and heads

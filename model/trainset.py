@@ -58,7 +58,7 @@ SHARD_SAMPLES = 1000  # ~49 MB of 128-px images a shard: few enough files at 1M 
 INDEX = "index.json"
 ARRAYS = ("images", "grasps", "offsets", "anchors", "present", "prompt_ids", "part_ids", "text", "text_offsets")
 TOKENS = "image_tokens"  # the array a pack for a frozen image tower adds
-MAX_CORRUPT = 0.001  # TrainConfig.max_corrupt's default: the share of samples a pack may skip for a corrupt file
+MAX_CORRUPT = 0.001  # TrainConfig.max_corrupt's default (read there): the share of samples a pack may skip for a corrupt file
 SHOWN = 5  # corrupt files a message names
 
 _SOURCE = None  # the dataset being packed: set before the pool forks, read by its workers
